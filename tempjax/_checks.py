@@ -1,0 +1,129 @@
+"""Host-side input validation: every error names the argument, the index and the value."""
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+
+def _index(flat_index: int, shape: tuple) -> str:
+    if len(shape) == 0:
+        return ""
+    return "[" + ", ".join(str(i) for i in np.unravel_index(flat_index, shape)) + "]"
+
+
+def as_numeric(name: str, value, ndim: int | None = None) -> np.ndarray:
+    """`value` as a numpy array of numbers (bool, int or float); `ndim` checked if given."""
+    array = np.asarray(value)
+    if array.dtype == object or not (
+        np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_
+    ):
+        raise TypeError(f"{name} must be numeric, got an array of {array.dtype}")
+    if np.issubdtype(array.dtype, np.complexfloating):
+        raise TypeError(f"{name} must be real, got {array.dtype}")
+    if ndim is not None and array.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimension(s), got shape {array.shape}")
+    return array
+
+
+def check_finite(name: str, array: np.ndarray, where: np.ndarray | None = None) -> None:
+    """Raise if any entry of `array` (restricted to `where`) is NaN or infinite."""
+    if not np.issubdtype(array.dtype, np.floating):
+        return
+    bad = ~np.isfinite(array)
+    if where is not None:
+        bad &= where
+    if bad.any():
+        flat = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{name}{_index(flat, array.shape)} = {array.flat[flat].item()!r} is not finite"
+        )
+
+
+def as_states(name: str, value) -> np.ndarray:
+    """Observation states as int8, every entry in {-1, 0, +1}."""
+    array = as_numeric(name, value)
+    bad = (array != -1) & (array != 0) & (array != 1)
+    if bad.any():
+        flat = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{name}{_index(flat, array.shape)} = {array.flat[flat].item()!r} is not in {{-1, 0, 1}}"
+        )
+    return array.astype(np.int8)
+
+
+def as_mask(name: str, value, shape: tuple) -> np.ndarray:
+    array = np.asarray(value)
+    if array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    if array.dtype != np.bool_:
+        numeric = as_numeric(name, array)
+        bad = (numeric != 0) & (numeric != 1)
+        if bad.any():
+            flat = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"{name}{_index(flat, shape)} = {numeric.flat[flat].item()!r} is not a boolean"
+            )
+        array = numeric.astype(bool)
+    return array
+
+
+def as_indices(name: str, value, upper: int) -> np.ndarray:
+    """Integer indices in [0, upper) as int32."""
+    array = as_numeric(name, value, ndim=1)
+    if np.issubdtype(array.dtype, np.floating):
+        check_finite(name, array)
+        fractional = array != np.round(array)
+        if fractional.any():
+            flat = int(np.flatnonzero(fractional)[0])
+            raise ValueError(f"{name}[{flat}] = {array[flat].item()!r} is not an integer")
+    bad = (array < 0) | (array >= upper)
+    if bad.any():
+        flat = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}[{flat}] = {array[flat].item()!r} is outside [0, {upper})")
+    return array.astype(np.int32)
+
+
+def check_same(name: str, actual, other_name: str, expected) -> None:
+    if actual != expected:
+        raise ValueError(f"{name} is {actual} but {other_name} is {expected}; they must agree")
+
+
+def positive(name: str, value) -> float:
+    value = real(name, value)
+    if not value > 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    return value
+
+
+def non_negative(name: str, value) -> float:
+    value = real(name, value)
+    if not value >= 0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+    return value
+
+
+def probability(name: str, value) -> float:
+    value = real(name, value)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+    return value
+
+
+def real(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a real number, got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def count(name: str, value) -> int:
+    """A non-negative integer (Python or numpy int, not bool)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    value = int(value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return value

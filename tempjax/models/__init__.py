@@ -1,0 +1,7 @@
+"""Temporal models: optax-style NamedTuples of pure functions `init`, `update`, `predict`."""
+from .base import Kernel, ModelState, TemporalModel, fit, make_model
+from .counting import static, sum, weighted_sum
+from .sliding import sliding_average
+
+__all__ = ["Kernel", "ModelState", "TemporalModel", "fit", "make_model", "static", "sum",
+           "weighted_sum", "sliding_average"]

@@ -1,0 +1,142 @@
+"""The one mechanism behind every temporal model.
+
+A model is written as a `Kernel`: pure, jit-able functions on arrays whose times are float32 offsets
+from the state's exact integer `reference`. `make_model` wraps a kernel into the public
+`TemporalModel(init, update, predict)`: host-side validation, clocks, padding to shape buckets, and one
+compiled call per operation. Every model shares that wrapper, so padding, epoch clocks and the two
+layouts behave the same for all of them.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _checks
+from .._time import bucket, to_offsets
+from ..history import History, Observations
+
+
+class Kernel(NamedTuple):
+    """Array-level model functions (jit-able, no host work).
+
+    init(num_features) -> stats, for the padded number of features.
+    update(stats, observations) -> stats; `observations` is an `Observations` of jax arrays whose
+        times are offsets from the state's reference.
+    predict(stats, offsets [Q] float32) -> scores [F, Q].
+    """
+
+    init: Callable[[int], Any]
+    update: Callable[[Any, Observations], Any]
+    predict: Callable[[Any, jax.Array], jax.Array]
+
+
+@jax.tree_util.register_pytree_node_class
+class ModelState:
+    """Statistics of a model (a pytree of [F_padded, ...] arrays) plus, as static data, the exact
+    integer `reference` (seconds) that their times are relative to, and the real `num_features`."""
+
+    def __init__(self, stats, reference: int | None, num_features: int):
+        self.stats = stats
+        self.reference = reference
+        self.num_features = num_features
+
+    def tree_flatten(self):
+        return (self.stats,), (self.reference, self.num_features)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(children[0], *aux)
+
+    def __repr__(self) -> str:
+        return (f"ModelState(num_features={self.num_features}, reference={self.reference}, "
+                f"stats={jax.tree_util.tree_map(lambda a: a.shape, self.stats)})")
+
+
+class TemporalModel(NamedTuple):
+    """A temporal model: `init(num_features)`, `update(state, history)`, `predict(state, times)`.
+
+    predict takes absolute seconds on the history's clock: a scalar gives scores [F], times [Q] give
+    [F, Q]. `kernel` holds the array-level functions for use inside other compiled code.
+    """
+
+    init: Callable[..., ModelState]
+    update: Callable[[ModelState, History], ModelState]
+    predict: Callable[[ModelState, Any], jax.Array]
+    name: str
+    params: dict
+    kernel: Kernel
+
+
+def make_model(name: str, params: dict, kernel: Kernel,
+               check: Callable[[ModelState, History], None] | None = None) -> TemporalModel:
+    """Wrap `kernel` into a TemporalModel; `check(state, history)` adds model-specific validation."""
+    init_compiled = jax.jit(kernel.init, static_argnums=0)
+    update_compiled = jax.jit(kernel.update)
+    predict_compiled = jax.jit(kernel.predict)
+
+    def init(num_features) -> ModelState:
+        num_features = _checks.count("num_features", num_features)
+        return ModelState(init_compiled(bucket(num_features)), None, num_features)
+
+    def update(state: ModelState, history: History) -> ModelState:
+        _check_state(state)
+        if not isinstance(history, History):
+            raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
+        _checks.check_same("history.num_features", history.num_features,
+                           "state.num_features", state.num_features)
+        if check is not None:
+            check(state, history)
+        reference = history.origin if state.reference is None else state.reference
+        obs = device_observations(history, bucket(state.num_features), reference)
+        return ModelState(update_compiled(state.stats, obs), reference, state.num_features)
+
+    def predict(state: ModelState, times) -> jax.Array:
+        _check_state(state)
+        offsets, scalar = prediction_offsets(times, state.reference)
+        scores = predict_compiled(state.stats, jnp.asarray(_pad_queries(offsets)))
+        scores = scores[: state.num_features, : len(offsets)]
+        return scores[:, 0] if scalar else scores
+
+    return TemporalModel(init, update, predict, name, dict(params), kernel)
+
+
+def fit(model: TemporalModel, history: History) -> ModelState:
+    """`model.update(model.init(history.num_features), history)`."""
+    return model.update(model.init(history.num_features), history)
+
+
+def device_observations(history: History, num_features: int, reference: int) -> Observations:
+    """The history's arrays, padded, as jax arrays with times relative to `reference`."""
+    obs = history.observations(pad=True, num_features=num_features)
+    shift = history.origin - reference
+    times = obs.times
+    if shift:
+        # Exact in float64 before the one rounding to float32.
+        times = np.where(obs.mask, times.astype(np.float64) + shift, 0).astype(np.float32)
+    return Observations(jnp.asarray(obs.states), jnp.asarray(times), jnp.asarray(obs.mask),
+                        None if obs.group is None else jnp.asarray(obs.group))
+
+
+def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
+    """float32 offsets [Q] of absolute prediction times, and whether a scalar was given."""
+    if isinstance(times, jax.core.Tracer):
+        raise TypeError("predict takes concrete times (absolute seconds); inside compiled code "
+                        "call model.kernel.predict with offsets from state.reference")
+    array = _checks.as_numeric("times", times)
+    if array.ndim > 1:
+        raise ValueError(f"times must be a scalar or a 1-D array, got shape {array.shape}")
+    _checks.check_finite("times", array)
+    scalar = array.ndim == 0
+    return to_offsets(np.atleast_1d(array), reference or 0), scalar
+
+
+def _pad_queries(offsets: np.ndarray) -> np.ndarray:
+    return np.pad(offsets, (0, bucket(len(offsets), minimum=1) - len(offsets)))
+
+
+def _check_state(state) -> None:
+    if not isinstance(state, ModelState):
+        raise TypeError(f"state must be a ModelState from model.init, got {type(state).__name__}")

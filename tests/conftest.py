@@ -1,0 +1,34 @@
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def data_dir() -> Path:
+    """The third-party data: $TEMPJAX_DATA, else ../shared/data beside the project."""
+    configured = os.environ.get("TEMPJAX_DATA")
+    return Path(configured) if configured else ROOT.parent / "shared" / "data"
+
+
+def reference_dir() -> Path:
+    """Outputs of the original implementations: $TEMPJAX_REFERENCE, else ../shared/reference."""
+    configured = os.environ.get("TEMPJAX_REFERENCE")
+    return Path(configured) if configured else ROOT.parent / "shared" / "reference"
+
+
+@pytest.fixture
+def data():
+    path = data_dir()
+    if not path.is_dir():
+        pytest.skip(f"the shared data set is not at {path} (set TEMPJAX_DATA to its folder)")
+    return path
+
+
+@pytest.fixture
+def reference():
+    path = reference_dir()
+    if not path.is_dir():
+        pytest.skip(f"the reference outputs are not at {path} (set TEMPJAX_REFERENCE)")
+    return path

@@ -1,0 +1,165 @@
+"""The contract every temporal model keeps: shapes, padding, layouts, incremental use, clocks, jit."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tempjax as tj
+from helpers import as_events, compiled_functions, random_map_history, random_maps
+from model_registry import MODELS
+
+EPOCH = 1.7e9
+ids = [entry.name for entry in MODELS]
+
+
+@pytest.fixture(params=MODELS, ids=ids)
+def entry(request):
+    return request.param
+
+
+def query_times(history, count=5):
+    last = history.times[history.mask].max()
+    return last + np.linspace(0.0, 3 * 86400.0, count)
+
+
+def test_predict_shapes(entry):
+    history = random_map_history(1)
+    model = entry.build()
+    state = tj.fit(model, history)
+    times = query_times(history)
+    scalar = model.predict(state, times[0])
+    batch = model.predict(state, times)
+    assert scalar.shape == (history.num_features,)
+    assert batch.shape == (history.num_features, len(times))
+    assert batch.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(batch[:, 0]), np.asarray(scalar), atol=entry.atol)
+
+
+def test_untrained_state_predicts_finite_scores(entry):
+    model = entry.build()
+    scores = model.predict(model.init(7), 1000.0)
+    assert scores.shape == (7,)
+    assert np.isfinite(np.asarray(scores)).all()
+
+
+def test_layouts_agree(entry):
+    history = random_map_history(2)
+    model = entry.build()
+    times = query_times(history)
+    by_maps = model.predict(tj.fit(model, history), times)
+    by_events = model.predict(tj.fit(model, as_events(history)), times)
+    np.testing.assert_allclose(np.asarray(by_maps), np.asarray(by_events), atol=entry.atol)
+
+
+def test_padding_changes_nothing(entry):
+    """More features, more maps and more (masked) steps leave the original features' scores alone."""
+    visit_times, states, feature_map, visit_mask = random_maps(3, num_features=20, num_maps=4)
+    small = tj.History.from_maps(visit_times, states, feature_map, visit_mask)
+    rng = np.random.default_rng(4)
+    extra = 300  # crosses a shape bucket
+    big_times = np.concatenate([visit_times, np.sort(rng.uniform(0, 1e6, (3, visit_times.shape[1])),
+                                                     axis=1) + visit_times.min()])
+    big_times = np.pad(big_times, ((0, 0), (0, 5)), constant_values=np.nan)
+    big_mask = np.pad(np.concatenate([visit_mask, np.ones((3, visit_mask.shape[1]), bool)]),
+                      ((0, 0), (0, 5)))
+    big_states = np.pad(np.concatenate([states, rng.integers(-1, 2, (extra, states.shape[1]))]),
+                        ((0, 0), (0, 5)))
+    big_map = np.concatenate([feature_map, rng.integers(4, 7, extra)])
+    big = tj.History.from_maps(big_times, big_states, big_map, big_mask, origin=small.origin)
+    model = entry.build()
+    times = query_times(small)
+    expected = np.asarray(model.predict(tj.fit(model, small), times))
+    actual = np.asarray(model.predict(tj.fit(model, big), times))[: small.num_features]
+    np.testing.assert_allclose(actual, expected, atol=entry.atol)
+
+
+@pytest.mark.parametrize("layout", ["maps", "events"])
+def test_incremental_equals_batch(entry, layout):
+    history = random_map_history(5, num_steps=12)
+    if layout == "events":
+        history = as_events(history)
+    model = entry.build()
+    times = query_times(history)
+    batch = np.asarray(model.predict(tj.fit(model, history), times))
+    one_at_a_time = model.init(history.num_features)
+    for step in range(history.num_steps):
+        one_at_a_time = model.update(one_at_a_time, history.step(step))
+    chunks = model.init(history.num_features)
+    for start, stop in [(0, 5), (5, 6), (6, 12)]:
+        window = tj.History(history.states[:, start:stop],
+                            history.observations().times[:, start:stop],
+                            history.observations().mask[:, start:stop], history.origin,
+                            history.feature_map)
+        chunks = model.update(chunks, window)
+    np.testing.assert_allclose(np.asarray(model.predict(one_at_a_time, times)), batch,
+                               atol=entry.atol)
+    np.testing.assert_allclose(np.asarray(model.predict(chunks, times)), batch, atol=entry.atol)
+
+
+def test_updates_from_histories_with_other_origins_combine(entry):
+    """Each visit built on its own (own origin, epoch clock) gives the batch result."""
+    visit_times, states, feature_map, visit_mask = random_maps(6, origin=EPOCH + 0.25)
+    history = tj.History.from_maps(visit_times, states, feature_map, visit_mask)
+    model = entry.build()
+    times = query_times(history)
+    batch = np.asarray(model.predict(tj.fit(model, history), times))
+    state = model.init(history.num_features)
+    for step in range(history.num_steps):
+        visit = tj.History.from_maps(visit_times[:, step:step + 1], states[:, step:step + 1],
+                                     feature_map, visit_mask[:, step:step + 1])
+        state = model.update(state, visit)
+    np.testing.assert_allclose(np.asarray(model.predict(state, times)), batch, atol=entry.atol)
+
+
+def test_epoch_shift_changes_nothing(entry):
+    visit_times, states, feature_map, visit_mask = random_maps(7)
+    model = entry.build()
+    plain = tj.History.from_maps(visit_times, states, feature_map, visit_mask)
+    shifted = tj.History.from_maps(visit_times + EPOCH, states, feature_map, visit_mask)
+    times = query_times(plain)
+    expected = np.asarray(model.predict(tj.fit(model, plain), times))
+    actual = np.asarray(model.predict(tj.fit(model, shifted), times + EPOCH))
+    np.testing.assert_allclose(actual, expected, atol=entry.atol)
+
+
+def test_kernels_are_jittable_and_compile_once_per_bucket(entry):
+    model = entry.build()
+    first = random_map_history(8, num_features=40)
+    second = random_map_history(9, num_features=50)  # same bucket of features (64)
+    times = query_times(first)
+    model.predict(tj.fit(model, first), times)
+    with compiled_functions() as compiled:
+        model.predict(tj.fit(model, second), times)
+    assert compiled == []
+    # The array-level kernels trace inside other compiled code.
+    state = model.init(first.num_features)
+    obs = jax.tree_util.tree_map(jnp.asarray, first.observations(pad=True, num_features=64))
+
+    @jax.jit
+    def fit_and_predict(stats, obs, offsets):
+        return model.kernel.predict(model.kernel.update(stats, obs), offsets)
+
+    scores = fit_and_predict(state.stats, obs, jnp.asarray(times - first.origin, jnp.float32))
+    expected = model.predict(tj.fit(model, first), times)
+    np.testing.assert_allclose(np.asarray(scores)[: first.num_features], np.asarray(expected),
+                               atol=entry.atol)
+
+
+def test_bad_parameters_raise(entry):
+    for params in entry.bad_params:
+        with pytest.raises(ValueError):
+            entry.build(**params)
+
+
+def test_bad_use_raises(entry):
+    model = entry.build()
+    history = random_map_history(10)
+    with pytest.raises(ValueError, match="num_features"):
+        model.update(model.init(history.num_features + 1), history)
+    state = tj.fit(model, history)
+    with pytest.raises(ValueError, match=r"times\[1\] = nan"):
+        model.predict(state, [1.0, float("nan")])
+    with pytest.raises(ValueError, match="1-D"):
+        model.predict(state, np.zeros((2, 2)))
+    with pytest.raises(TypeError, match="History"):
+        model.update(state, history.states)
