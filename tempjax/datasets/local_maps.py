@@ -1,0 +1,235 @@
+"""BearNav maps: local-map files and the path profile (OpenCV FileStorage YAML).
+
+A route taught as `NAME` is stored as `NAME.yaml` (the path profile, key `Path`: a flat list of
+distance, forward speed, angular speed and flipper speed, four numbers per change of the commands) and one
+local map per map point, `NAME_<distance>.yaml`, with keys `Image` (the camera image), `Keypoints`,
+`Descriptors` and, where the map was rated, `Ratings` (one number per feature).
+
+Keypoints are read in both layouts OpenCV has written: one `[x, y, size, angle, response, octave,
+class_id]` sequence per keypoint (OpenCV >= 3), or one flat sequence of 7 numbers per keypoint
+(OpenCV 2.4).
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from ..vision import ImageFeatures
+
+PATH_FIELDS = ("distance", "forward", "angular", "flipper")
+_KEYPOINT_WIDTH = 7
+_MAP_NAME = re.compile(r"^(?P<name>.+)_(?P<distance>-?\d+(?:\.\d+)?)$")
+
+
+class LocalMap(NamedTuple):
+    """One local map: keypoints [N, 6] float64 (x, y, size, angle, response, octave), class_id [N]
+    int32, descriptors [N, D], image [H, W(, C)] or None, ratings [N] float64 or None, and the
+    distance along the route (m) from the file name, or None."""
+
+    keypoints: np.ndarray
+    class_id: np.ndarray
+    descriptors: np.ndarray
+    image: np.ndarray | None
+    ratings: np.ndarray | None
+    distance: float | None
+
+    @property
+    def features(self) -> ImageFeatures:
+        """The map's features, ready for `tempjax.vision.match`."""
+        return ImageFeatures(self.keypoints, self.descriptors)
+
+
+class Route(NamedTuple):
+    """A taught route: the path profile [K, 4] (or None) and its local maps sorted by distance."""
+
+    profile: np.ndarray | None
+    maps: list
+    distances: np.ndarray
+
+
+def _open(path) -> tuple[Path, cv2.FileStorage]:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    try:
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as error:
+        raise ValueError(f"{path}: not a readable OpenCV FileStorage file ({_reason(error)})") from None
+    if not storage.isOpened():
+        raise ValueError(f"{path}: not a readable OpenCV FileStorage file")
+    return path, storage
+
+
+def _reason(error) -> str:
+    cause = error.__cause__ or error
+    text = str(cause).strip().splitlines()
+    return text[-1] if text else type(cause).__name__
+
+
+def read_local_map(path) -> LocalMap:
+    """Read a BearNav local-map file; ValueError naming the file (and key) when it cannot be used."""
+    path, storage = _open(path)
+    try:
+        keypoints = _keypoints(path, storage.getNode("Keypoints"))
+        descriptors = _matrix(path, storage, "Descriptors", required=True)
+        image = _matrix(path, storage, "Image", required=False)
+        ratings = _numbers(path, storage.getNode("Ratings"), "Ratings")
+    finally:
+        storage.release()
+    if len(descriptors) != len(keypoints):
+        raise ValueError(f"{path}: {len(keypoints)} keypoints but {len(descriptors)} descriptor "
+                         "rows; they must agree")
+    if ratings is not None and len(ratings) != len(keypoints):
+        raise ValueError(f"{path}: {len(keypoints)} keypoints but {len(ratings)} ratings; they "
+                         "must agree")
+    if descriptors.dtype not in (np.uint8, np.float32):
+        descriptors = descriptors.astype(np.float32)
+    name = _MAP_NAME.match(path.stem)
+    return LocalMap(keypoints[:, :6].copy(), keypoints[:, 6].astype(np.int32), descriptors, image,
+                    ratings, float(name.group("distance")) if name else None)
+
+
+def _keypoints(path: Path, node) -> np.ndarray:
+    if node.empty() or node.isNone():
+        raise ValueError(f"{path}: no 'Keypoints' entry")
+    if not node.isSeq():
+        raise ValueError(f"{path}: 'Keypoints' is not a sequence")
+    count = node.size()
+    if count == 0:
+        return np.zeros((0, _KEYPOINT_WIDTH))
+    if node.at(0).isSeq():
+        # FileStorage's Python API has no bulk read of sequences; one conversion per keypoint.
+        rows = [_numbers(path, node.at(i), f"Keypoints[{i}]") for i in range(count)]
+        for i, row in enumerate(rows):
+            if len(row) != _KEYPOINT_WIDTH:
+                raise ValueError(f"{path}: Keypoints[{i}] has {len(row)} numbers, expected "
+                                 f"{_KEYPOINT_WIDTH} (x, y, size, angle, response, octave, class_id)")
+        return np.array(rows, np.float64)
+    flat = _numbers(path, node, "Keypoints")
+    if len(flat) % _KEYPOINT_WIDTH:
+        raise ValueError(f"{path}: 'Keypoints' has {len(flat)} numbers, not a multiple of "
+                         f"{_KEYPOINT_WIDTH} (x, y, size, angle, response, octave, class_id)")
+    return flat.reshape(-1, _KEYPOINT_WIDTH)
+
+
+def _numbers(path: Path, node, key: str) -> np.ndarray | None:
+    """A sequence of numbers (or a matrix) as float64 [N]; None when the entry is absent."""
+    if node.empty() or node.isNone():
+        return None
+    if node.isSeq():
+        values = []
+        for i in range(node.size()):
+            item = node.at(i)
+            if not (item.isInt() or item.isReal()):
+                raise ValueError(f"{path}: {key}[{i}] is not a number")
+            values.append(item.real())
+        return np.array(values, np.float64)
+    if node.isMap():
+        matrix = node.mat()
+        if matrix is not None:
+            return np.asarray(matrix, np.float64).reshape(-1)
+    raise ValueError(f"{path}: {key!r} is neither a sequence of numbers nor a matrix")
+
+
+def _matrix(path: Path, storage, key: str, required: bool) -> np.ndarray | None:
+    node = storage.getNode(key)
+    if node.empty() or node.isNone():
+        if required:
+            raise ValueError(f"{path}: no {key!r} entry")
+        return None
+    matrix = node.mat() if node.isMap() else None
+    if matrix is None:
+        raise ValueError(f"{path}: {key!r} is not an OpenCV matrix")
+    if matrix.ndim == 1:
+        matrix = matrix.reshape(-1, 1)
+    return matrix
+
+
+def write_local_map(path, features: ImageFeatures, image=None, ratings=None,
+                    class_id=None) -> None:
+    """Write a local map as BearNav reads it (keypoints one sequence each, as OpenCV >= 3 writes)."""
+    path = Path(path)
+    keypoints = np.asarray(features.keypoints, np.float64)
+    count = len(keypoints)
+    class_id = np.full(count, -1) if class_id is None else np.asarray(class_id)
+    if ratings is not None:
+        ratings = np.asarray(ratings, np.float64).reshape(-1)
+        if len(ratings) != count:
+            raise ValueError(f"ratings has {len(ratings)} entries but there are {count} features")
+    temporary = path.with_name(path.name + ".partial.yaml")
+    storage = cv2.FileStorage(str(temporary), cv2.FILE_STORAGE_WRITE)
+    try:
+        if image is not None:
+            storage.write("Image", np.asarray(image))
+        storage.startWriteStruct("Keypoints", cv2.FILE_NODE_SEQ)
+        for row, label in zip(keypoints, class_id):
+            storage.startWriteStruct("", cv2.FILE_NODE_SEQ | cv2.FILE_NODE_FLOW)
+            for value in row[:5]:
+                storage.write("", float(value))
+            storage.write("", int(row[5]))
+            storage.write("", int(label))
+            storage.endWriteStruct()
+        storage.endWriteStruct()
+        storage.write("Descriptors", np.asarray(features.descriptors))
+        if ratings is not None:
+            _write_sequence(storage, "Ratings", ratings)
+    finally:
+        storage.release()
+    temporary.replace(path)
+
+
+def read_path_profile(path) -> np.ndarray:
+    """The path profile [K, 4]: distance (m), forward, angular and flipper speed per command change."""
+    path, storage = _open(path)
+    try:
+        values = _numbers(path, storage.getNode("Path"), "Path")
+    finally:
+        storage.release()
+    if values is None:
+        raise ValueError(f"{path}: no 'Path' entry")
+    if len(values) % len(PATH_FIELDS):
+        raise ValueError(f"{path}: 'Path' has {len(values)} numbers, not a multiple of "
+                         f"{len(PATH_FIELDS)} ({', '.join(PATH_FIELDS)})")
+    return values.reshape(-1, len(PATH_FIELDS))
+
+
+def write_path_profile(path, profile) -> None:
+    """Write a path profile [K, 4] (distance, forward, angular, flipper)."""
+    profile = np.asarray(profile, np.float64)
+    if profile.ndim != 2 or profile.shape[1] != len(PATH_FIELDS):
+        raise ValueError(f"profile must have shape (K, {len(PATH_FIELDS)}), got {profile.shape}")
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    try:
+        _write_sequence(storage, "Path", profile.reshape(-1))
+    finally:
+        storage.release()
+
+
+def _write_sequence(storage, key: str, values) -> None:
+    storage.startWriteStruct(key, cv2.FILE_NODE_SEQ | cv2.FILE_NODE_FLOW)
+    for value in values:
+        storage.write("", float(value))
+    storage.endWriteStruct()
+
+
+def read_route(prefix) -> Route:
+    """A taught route `prefix` (e.g. `maps/park`): `prefix.yaml` when present and every
+    `prefix_<distance>.yaml`, sorted by distance."""
+    prefix = Path(prefix)
+    folder = prefix.parent
+    files = []
+    for candidate in folder.glob(f"{prefix.name}_*.yaml"):
+        name = _MAP_NAME.match(candidate.stem)
+        if name and name.group("name") == prefix.name:
+            files.append((float(name.group("distance")), candidate))
+    if not files:
+        raise ValueError(f"{folder}: no local maps named {prefix.name}_<distance>.yaml")
+    files.sort()
+    profile_path = prefix.with_name(prefix.name + ".yaml")
+    profile = read_path_profile(profile_path) if profile_path.is_file() else None
+    return Route(profile, [read_local_map(path) for _, path in files],
+                 np.array([distance for distance, _ in files]))
