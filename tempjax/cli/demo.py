@@ -1,0 +1,171 @@
+"""tempjax demo: simulate a route, fit every model on the first weeks, score the later visits.
+
+The demo is a list of tables (`TABLES`), each a function of one `Experiment` (the route, the
+train/test split and every model's scores at the later visits); models are listed in `MODELS`.
+"""
+from __future__ import annotations
+
+import textwrap
+import time
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from .. import _checks, evaluation, models
+from .._progress import progress
+from ..datasets.simulate import DAY, SimulatedRoute
+from ..history import History
+from ..models import TemporalModel, fit
+from .simulate import add_route_arguments, describe, route_from_args
+
+
+class DemoModel(NamedTuple):
+    """A model of the demo: its label, a builder, and whether its scores are probabilities (then
+    the Brier score and log loss are reported too)."""
+
+    label: str
+    build: Callable[[], TemporalModel]
+    probabilistic: bool = False
+
+
+MODELS = [
+    DemoModel("static", models.static),
+    DemoModel("sum", models.sum),
+    DemoModel("weighted_sum(w=2)", lambda: models.weighted_sum(2.0)),
+    DemoModel("sliding_average(tau=43200)", lambda: models.sliding_average(43200.0)),
+]
+
+
+class Experiment(NamedTuple):
+    """The route split after `train_days`: models fitted on `train`, scored at the later traversals.
+
+    entries: the DemoModels scored. split_time: absolute seconds.
+    test_columns: [Q] traversals (columns of the route's history) after the split.
+    query_times: [Q] absolute seconds each later traversal is scored at (the median time of its
+        map visits; a traversal takes minutes).
+    outcomes: [F, Q] bool, matched correctly then. mask: [F, Q] bool, the feature's map was visited.
+    scores: {label: [F, Q] numpy}. seconds: {label: fit and predict seconds, compilation included}.
+    """
+
+    route: SimulatedRoute
+    entries: list
+    train_days: int
+    split_time: float
+    train: History
+    test_columns: np.ndarray
+    query_times: np.ndarray
+    outcomes: np.ndarray
+    mask: np.ndarray
+    scores: dict
+    seconds: dict
+
+
+class Table(NamedTuple):
+    title: str
+    header: list
+    rows: list
+    notes: tuple = ()
+
+
+def register(commands) -> None:
+    parser = commands.add_parser(
+        "demo", help="simulate a route and compare the temporal models on it",
+        description="Simulate a teach-and-repeat route, fit every temporal model on the first "
+                    "--train-days, predict the later traversals and print how well each model's "
+                    "scores pick the features that were then matched correctly.")
+    add_route_arguments(parser)
+    parser.add_argument("--train-days", type=int, default=21,
+                        help="days used for fitting; the later days are predicted (default: 21)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    started = time.perf_counter()
+    route = route_from_args(args)
+    print(describe(route))
+    experiment = prepare(route, args.train_days, MODELS, show_progress=not args.no_progress)
+    for make_table in TABLES:
+        print()
+        print(format_table(make_table(experiment)))
+    print(f"\ndemo took {time.perf_counter() - started:.1f} s (JAX compilation included)")
+    return 0
+
+
+def prepare(route: SimulatedRoute, train_days: int, entries=MODELS,
+            show_progress: bool = True) -> Experiment:
+    """Split the route after `train_days` days, fit every model on the first part and score every
+    feature at every later traversal."""
+    train_days = _checks.count("train_days", train_days)
+    days = route.settings["days"]
+    if not 1 <= train_days < days:
+        raise ValueError(f"train_days must be in [1, {days - 1}] for a route of {days} days, "
+                         f"got {train_days}")
+    history = route.history
+    split_time = route.settings["start"] + train_days * DAY
+    train = history.before(split_time)
+    visit_times = np.where(history.visit_mask, history.visit_times, np.nan)
+    test_columns = np.flatnonzero(np.nanmin(visit_times, axis=0) >= split_time)
+    query_times = np.nanmedian(visit_times[:, test_columns], axis=0)
+    outcomes = history.states[:, test_columns] == 1
+    mask = history.mask[:, test_columns]
+    scores, seconds = {}, {}
+    for entry in progress(entries, desc="fit and predict", enabled=show_progress):
+        started = time.perf_counter()
+        model = entry.build()
+        scores[entry.label] = np.asarray(model.predict(fit(model, train), query_times))
+        seconds[entry.label] = time.perf_counter() - started
+    return Experiment(route, list(entries), train_days, split_time, train, test_columns,
+                      query_times, outcomes, mask, scores, seconds)
+
+
+def model_table(experiment: Experiment) -> Table:
+    """AUC, precision of the top half per map visit, Brier score and log loss of every model, and of
+    the simulation's true match probability as the best any model can do."""
+    rows = [[entry.label,
+             *_predictive_metrics(experiment, experiment.scores[entry.label], entry.probabilistic),
+             f"{experiment.seconds[entry.label]:.2f}"] for entry in experiment.entries]
+    truth = experiment.route.match_probability[:, experiment.test_columns]
+    rows.append(["(true probability)", *_predictive_metrics(experiment, truth, True), "-"])
+    base_rate = experiment.outcomes[experiment.mask].mean()
+    test_days = experiment.route.settings["days"] - experiment.train_days
+    return Table(
+        title=(f"Scores at the {len(experiment.test_columns)} traversals of the last {test_days} "
+               f"days, models fitted on the first {experiment.train_days} days "
+               f"({experiment.train.num_steps} traversals)"),
+        header=["model", "AUC", "top-half precision", "Brier", "log loss", "fit+predict s"],
+        rows=rows,
+        notes=(f"AUC: of the score vs 'matched correctly' over all (feature, later visit) pairs; "
+               f"top-half precision: share matched correctly among the better-scored half of each "
+               f"map at each visit (the share over all features is {base_rate:.3f}); Brier and log "
+               f"loss for models whose scores are probabilities.",))
+
+
+def _predictive_metrics(experiment: Experiment, scores, probabilistic: bool) -> list:
+    outcomes, mask = experiment.outcomes, experiment.mask
+    groups = experiment.route.history.feature_map
+    values = [evaluation.roc_auc(scores, outcomes, mask),
+              evaluation.precision_at_fraction(scores, outcomes, 0.5, groups=groups, mask=mask)]
+    if probabilistic:
+        values += [evaluation.brier_score(scores, outcomes, mask),
+                   evaluation.log_loss(scores, outcomes, mask)]
+    return [f"{value:.3f}" for value in values] + ["-"] * (4 - len(values))
+
+
+def format_table(table: Table) -> str:
+    """The table as aligned text: a title, a header, a rule, the rows, a blank line, the notes."""
+    cells = [table.header, *table.rows]
+    widths = [max(len(str(row[column])) for row in cells) for column in range(len(table.header))]
+
+    def line(row):
+        first = str(row[0]).ljust(widths[0])
+        rest = (str(cell).rjust(width) for cell, width in zip(row[1:], widths[1:]))
+        return "  ".join([first, *rest]).rstrip()
+
+    rule = "  ".join("-" * width for width in widths)
+    notes = [textwrap.fill(note, width=max(len(rule), 72)) for note in table.notes]
+    return "\n".join([table.title, line(table.header), rule, *map(line, table.rows),
+                      *([""] + notes if notes else [])])
+
+
+TABLES = [model_table]

@@ -1,0 +1,4 @@
+"""Evaluation: how well scores predict the matches that later happened."""
+from .predictive import brier_score, log_loss, precision_at_fraction, roc_auc
+
+__all__ = ["brier_score", "log_loss", "precision_at_fraction", "roc_auc"]
