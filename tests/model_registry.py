@@ -22,4 +22,10 @@ MODELS = [
           bad_params=({"w": -1.0}, {"w": float("nan")})),
     Entry("sliding_average", lambda **kw: tj.models.sliding_average(**{"tau": 43200.0, **kw}),
           bad_params=({"tau": 0.0}, {"tau": -5.0}, {"tau": float("inf")})),
+    Entry("persistence",
+          lambda **kw: tj.models.persistence(**{"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2,
+                                                "P_F": 0.05, **kw}),
+          bad_params=({"P_M": 1.5}, {"P_F": -0.1}, {"P_M": [0.1, 2.0]}, {"lambda_l": 1e-3},
+                      {"lambda_l": 0.0}, {"lambda_u": -1.0}, {"lambda_l": float("nan")},
+                      {"lambda_l": [1e-7, 1e-6], "lambda_u": [1e-4]})),
 ]

@@ -22,7 +22,8 @@ from ..history import History, Observations
 class Kernel(NamedTuple):
     """Array-level model functions (jit-able, no host work).
 
-    init(num_features) -> stats, for the padded number of features.
+    init(num_features, **options) -> stats, for the padded number of features; `options` are the
+        arrays that the model's `init_options` made of the options given to `TemporalModel.init`.
     update(stats, observations) -> stats; `observations` is an `Observations` of jax arrays whose
         times are offsets from the state's reference.
     predict(stats, offsets [Q] float32) -> scores [F, Q].
@@ -56,7 +57,8 @@ class ModelState:
 
 
 class TemporalModel(NamedTuple):
-    """A temporal model: `init(num_features)`, `update(state, history)`, `predict(state, times)`.
+    """A temporal model: `init(num_features, **options)`, `update(state, history)`,
+    `predict(state, times)`.
 
     predict takes absolute seconds on the history's clock: a scalar gives scores [F], times [Q] give
     [F, Q]. `kernel` holds the array-level functions for use inside other compiled code.
@@ -71,15 +73,28 @@ class TemporalModel(NamedTuple):
 
 
 def make_model(name: str, params: dict, kernel: Kernel,
-               check: Callable[[ModelState, History], None] | None = None) -> TemporalModel:
-    """Wrap `kernel` into a TemporalModel; `check(state, history)` adds model-specific validation."""
+               check: Callable[[ModelState, History], None] | None = None,
+               init_options: Callable[..., tuple[int | None, dict]] | None = None) -> TemporalModel:
+    """Wrap `kernel` into a TemporalModel; `check(state, history)` adds model-specific validation.
+
+    `init_options(num_features, padded_features, **options) -> (reference, arrays)` validates, on the
+    host, the model-specific options of `init` (called also when none are given): `arrays` (padded to
+    `padded_features`) go to `kernel.init`, and `reference` (exact integer seconds, or None to take the
+    first history's origin) becomes the state's clock, so that absolute times given to `init` are
+    offsets on the same clock as every later update. Without it, `init` takes no options.
+    """
     init_compiled = jax.jit(kernel.init, static_argnums=0)
     update_compiled = jax.jit(kernel.update)
     predict_compiled = jax.jit(kernel.predict)
 
-    def init(num_features) -> ModelState:
+    def init(num_features, **options) -> ModelState:
         num_features = _checks.count("num_features", num_features)
-        return ModelState(init_compiled(bucket(num_features)), None, num_features)
+        reference, arrays = None, {}
+        if init_options is not None:
+            reference, arrays = init_options(num_features, bucket(num_features), **options)
+        elif options:
+            raise TypeError(f"{name}.init takes no options, got {', '.join(sorted(options))}")
+        return ModelState(init_compiled(bucket(num_features), **arrays), reference, num_features)
 
     def update(state: ModelState, history: History) -> ModelState:
         _check_state(state)

@@ -1,0 +1,231 @@
+"""The persistence filter (Rosen, Mason & Leonard, ICRA 2016): P(a feature still exists at t).
+
+A feature exists from its initialization time t0 until an unknown time T with prior P(T - t0 > t) =
+S(t), the general-purpose survival function S(t) = [E1(lambda_l t) - E1(lambda_u t)] / ln(lambda_u /
+lambda_l). Every valid observation is a detector output y = (state == +1) with P(y | exists) = 1 - P_M
+and P(y | gone) = P_F. After observations y_1..y_N at t_1 <= ... <= t_N the posterior is
+
+    P(T > t | Y) = p(Y | T >= t_N) S(t - t0) / p(Y),   t >= t_N,
+
+where p(Y) = L_N + p(Y | T >= t_N) S(t_N - t0) and Rosen's lower partial sum obeys
+L_n = p(y_n | gone) [L_{n-1} + p(Y_{1:n-1} | T >= t_{n-1}) (S(t_{n-1} - t0) - S(t_n - t0))], L_0 = 0.
+Everything is kept in log space, so nothing underflows however long a feature has been observed.
+
+Order matters: observations are folded in time order. Within a history every feature's valid times
+must not decrease along the step axis, and an update may not contain observations older than the
+state's latest one (nor older than the initialization time): both are a ValueError, never a silent
+reordering. Equal times are allowed (their order does not change the posterior).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _checks
+from .._special import log1mexp, log_e1
+from .._time import earliest, to_absolute, to_offsets
+from ..history import History, Observations
+from .base import Kernel, ModelState, TemporalModel, make_model
+
+
+class PersistenceStats(NamedTuple):
+    """Filter state and parameters, all [F] float32 (times are offsets from the state's reference).
+
+    start: initialization time t0 (NaN until set: the first observation sets it).
+    latest: time of the latest observation (t0 before any).
+    log_survival: log S(latest - t0). log_likelihood: log p(Y | T >= latest).
+    log_lower: log L_N, Rosen's lower partial sum (-inf before any observation).
+    lambda_l, lambda_u: rates (1/s) of the survival prior; log_norm = log ln(lambda_u / lambda_l).
+    log_hit_exists, log_miss_exists, log_hit_gone, log_miss_gone: log P(y | state of the feature).
+    """
+
+    start: jax.Array
+    latest: jax.Array
+    log_survival: jax.Array
+    log_likelihood: jax.Array
+    log_lower: jax.Array
+    lambda_l: jax.Array
+    lambda_u: jax.Array
+    log_norm: jax.Array
+    log_hit_exists: jax.Array
+    log_miss_exists: jax.Array
+    log_hit_gone: jax.Array
+    log_miss_gone: jax.Array
+
+
+_PARAMETERS = ("lambda_l", "lambda_u", "log_norm", "log_hit_exists", "log_miss_exists",
+               "log_hit_gone", "log_miss_gone")
+
+
+def log_survival(elapsed, lambda_l, lambda_u, log_norm):
+    """log S(elapsed) of the general-purpose prior; 0 for elapsed <= 0. Shapes broadcast."""
+    positive = elapsed > 0
+    elapsed = jnp.where(positive, elapsed, 1.0)
+    log_e1_low = log_e1(lambda_l * elapsed)
+    log_e1_high = log_e1(lambda_u * elapsed)  # the smaller of the two: lambda_u > lambda_l
+    log_difference = log_e1_low + log1mexp(log_e1_high - log_e1_low)
+    return jnp.where(positive, jnp.minimum(log_difference - log_norm, 0.0), 0.0)
+
+
+def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1,
+                P_F: float = 0.05) -> TemporalModel:  # noqa: N803 - the names of the paper
+    """Rosen et al.'s persistence filter; predict gives P(the feature still exists at t) [F].
+
+    lambda_l < lambda_u: rates (1/s) bounding the survival prior (features live between ~1/lambda_u
+    and ~1/lambda_l seconds). P_M: probability of missing an existing feature; P_F: probability of a
+    false detection of a gone one. Each is a scalar or one value per feature ([F]).
+    `init(F, initialization_time=None)`: t0 per feature ([F] or a scalar, absolute seconds); None
+    starts every feature at its first observation. A feature with neither predicts 1. Times before
+    a feature's latest observation are predicted as at that observation (the filter's belief is
+    about the present and the future).
+    """
+    params = {"lambda_l": _parameter("lambda_l", lambda_l, _positive),
+              "lambda_u": _parameter("lambda_u", lambda_u, _positive),
+              "P_M": _parameter("P_M", P_M, _probability),
+              "P_F": _parameter("P_F", P_F, _probability)}
+    lengths = {name: value.size for name, value in params.items() if value.ndim == 1}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"per-feature parameters must have one length, got {lengths}")
+    low, high = np.broadcast_arrays(params["lambda_l"], params["lambda_u"])
+    bad = np.flatnonzero(low >= high)
+    if bad.size:
+        index = "" if low.ndim == 0 else f"[{bad[0]}]"
+        raise ValueError(f"lambda_l{index} = {low.flat[bad[0]]!r} must be < lambda_u{index} = "
+                         f"{high.flat[bad[0]]!r}")
+    num_parameters = next(iter(lengths.values()), None)
+    with np.errstate(divide="ignore"):
+        per_feature = {
+            "lambda_l": params["lambda_l"], "lambda_u": params["lambda_u"],
+            "log_norm": np.log(np.log(params["lambda_u"] / params["lambda_l"])),
+            "log_hit_exists": np.log1p(-params["P_M"]), "log_miss_exists": np.log(params["P_M"]),
+            "log_hit_gone": np.log(params["P_F"]), "log_miss_gone": np.log1p(-params["P_F"])}
+
+    def init_options(num_features, padded, initialization_time=None):
+        if num_parameters is not None:
+            _checks.check_same("num_features", num_features, "the number of per-feature parameters",
+                               num_parameters)
+        arrays = {name: _pad(np.broadcast_to(value, (num_features,)), padded, value.flat[0])
+                  for name, value in per_feature.items()}
+        reference, start = None, np.full(padded, np.nan, np.float32)
+        if initialization_time is not None:
+            times = _checks.as_numeric("initialization_time", initialization_time)
+            if times.ndim > 1 or (times.ndim == 1 and len(times) != num_features):
+                raise ValueError(f"initialization_time must be a scalar or have shape "
+                                 f"({num_features},), got {times.shape}")
+            _checks.check_finite("initialization_time", times)
+            times = np.broadcast_to(times, (num_features,))
+            reference = earliest(times)
+            start[:num_features] = to_offsets(times, reference)
+        arrays["start"] = start
+        return reference, arrays
+
+    def init(num_features: int, start, **parameters) -> PersistenceStats:
+        zeros = jnp.zeros(num_features, jnp.float32)
+        return PersistenceStats(start=start, latest=start, log_survival=zeros,
+                                log_likelihood=zeros,
+                                log_lower=jnp.full(num_features, -jnp.inf, jnp.float32),
+                                **parameters)
+
+    def update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
+        lambdas = (stats.lambda_l, stats.lambda_u, stats.log_norm)
+
+        def step(filter_state, row):
+            start, latest, log_s, log_likelihood, log_lower = filter_state
+            times, valid, states = row
+            if obs.group is not None:
+                times, valid = times[obs.group], valid[obs.group]
+            hit = states == 1
+            start = jnp.where(valid & jnp.isnan(start), times, start)
+            log_s_now = log_survival(times - start, *lambdas)
+            # log(S(t_{n-1}) - S(t_n)): the feature vanished between the two observations.
+            log_vanished = log_s + log1mexp(log_s_now - log_s)
+            new = (start, times, log_s_now,
+                   log_likelihood + jnp.where(hit, stats.log_hit_exists, stats.log_miss_exists),
+                   jnp.where(hit, stats.log_hit_gone, stats.log_miss_gone)
+                   + jnp.logaddexp(log_lower, log_likelihood + log_vanished))
+            return tuple(jnp.where(valid, a, b) for a, b in zip(new, filter_state)), None
+
+        initial = (stats.start, stats.latest, stats.log_survival, stats.log_likelihood,
+                   stats.log_lower)
+        final, _ = jax.lax.scan(step, initial, (obs.times.T, obs.mask.T, obs.states.T))
+        return stats._replace(**dict(zip(("start", "latest", "log_survival", "log_likelihood",
+                                          "log_lower"), final)))
+
+    def predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
+        started = ~jnp.isnan(stats.start)
+        start = jnp.where(started, stats.start, 0.0)[:, None]
+        times = jnp.maximum(offsets[None, :], stats.latest[:, None])
+        log_s = log_survival(times - start, stats.lambda_l[:, None], stats.lambda_u[:, None],
+                             stats.log_norm[:, None])
+        log_evidence = jnp.logaddexp(stats.log_lower, stats.log_likelihood + stats.log_survival)
+        # p(Y) = 0 only for observations the parameters call impossible (P_M = P_F = 0).
+        posterior = jnp.where(jnp.isfinite(log_evidence)[:, None],
+                              jnp.exp(stats.log_likelihood[:, None] + log_s
+                                      - log_evidence[:, None]), 0.0)
+        return jnp.where(started[:, None], jnp.minimum(posterior, 1.0), 1.0)
+
+    def check(state: ModelState, history: History) -> None:
+        _check_time_order(state, history)
+
+    return make_model("persistence", params, Kernel(init, update, predict), check, init_options)
+
+
+def _check_time_order(state: ModelState, history: History) -> None:
+    """Valid times must not decrease along the steps, nor go before the state's latest / t0."""
+    obs = history.observations()
+    rows = "visit_times" if obs.group is not None else "times"
+    masked = np.where(obs.mask, obs.times, -np.inf)
+    before = np.maximum.accumulate(masked, axis=1)[:, :-1]
+    bad = obs.mask[:, 1:] & (obs.times[:, 1:] < before)
+    if bad.any():
+        row, column = (int(i) for i in np.argwhere(bad)[0])
+        value = float(to_absolute(obs.times[row, column + 1], history.origin))
+        earlier = float(to_absolute(before[row, column], history.origin))
+        raise ValueError(f"{rows}[{row}, {column + 1}] = {value!r} is earlier than {earlier!r} at a "
+                         f"previous step: the persistence filter needs observations in time order")
+    if state.reference is None:
+        return
+    # The offsets exactly as the kernel will see them (float64 shift, one rounding to float32).
+    times = (obs.feature_times.astype(np.float64) + (history.origin - state.reference)).astype(
+        np.float32)
+    mask = obs.feature_mask
+    first = np.where(mask.any(axis=1), np.where(mask, times, np.inf).min(axis=1), np.inf)
+    latest = np.asarray(state.stats.latest)[: state.num_features]
+    bad = np.flatnonzero(first < latest)  # NaN (not started) compares False
+    if bad.size:
+        feature = int(bad[0])
+        when = float(to_absolute(first[feature], state.reference))
+        since = float(to_absolute(latest[feature], state.reference))
+        raise ValueError(f"feature {feature} has an observation at {when!r}, before the state's "
+                         f"latest observation or initialization time {since!r}: the persistence "
+                         "filter needs observations in time order")
+
+
+def _positive(value: np.ndarray) -> np.ndarray:
+    return np.isfinite(value) & (value > 0)
+
+
+def _probability(value: np.ndarray) -> np.ndarray:
+    return (value >= 0) & (value <= 1)
+
+
+def _parameter(name: str, value, valid) -> np.ndarray:
+    """A scalar or a 1-D array of float64 whose every entry passes `valid`."""
+    array = _checks.as_numeric(name, value).astype(np.float64)
+    if array.ndim > 1:
+        raise ValueError(f"{name} must be a scalar or one value per feature, got shape {array.shape}")
+    ok = valid(array)
+    if not np.all(ok):
+        flat = int(np.flatnonzero(~np.atleast_1d(ok))[0])
+        index = "" if array.ndim == 0 else f"[{flat}]"
+        rule = "in [0, 1]" if valid is _probability else "finite and > 0"
+        raise ValueError(f"{name}{index} = {array.flat[flat].item()!r} must be {rule}")
+    return array
+
+
+def _pad(values: np.ndarray, size: int, fill) -> np.ndarray:
+    """float32 [size]; padded features get a valid parameter so that they stay finite."""
+    return np.concatenate([values, np.full(size - len(values), fill)]).astype(np.float32)

@@ -1,0 +1,175 @@
+"""The persistence filter against the original Python implementation and a float64 recursion."""
+import numpy as np
+import pytest
+
+import tempjax as tj
+from tempjax._special import log_e1
+
+special = pytest.importorskip("scipy.special")
+
+
+def float64_filter(times, detected, lambda_l, lambda_u, p_m, p_f, start, query):
+    """Rosen's recursion in float64 with scipy's E1 (linear space; fine where nothing underflows)."""
+    def survival(t):
+        t = max(t - start, 0.0)
+        if t == 0:
+            return 1.0
+        return (special.exp1(lambda_l * t) - special.exp1(lambda_u * t)) / np.log(lambda_u / lambda_l)
+
+    likelihood, lower, previous = 1.0, 0.0, 1.0
+    for t, hit in zip(times, detected):
+        now = survival(t)
+        lower = (p_f if hit else 1 - p_f) * (lower + likelihood * (previous - now))
+        likelihood *= (1 - p_m) if hit else p_m
+        previous = now
+    return likelihood * survival(query) / (lower + likelihood * previous)
+
+
+@pytest.fixture
+def persistence_reference(reference):
+    path = reference / "persistence_filter.npz"
+    if not path.exists():
+        pytest.skip(f"{path} is missing")
+    with np.load(path) as data:
+        return {key: data[key] for key in data.files}
+
+
+def test_matches_the_original_implementation(persistence_reference):
+    ref = persistence_reference
+    num_series = len(ref["times"])
+    model = tj.models.persistence(ref["lambda_l"], ref["lambda_u"], ref["P_M"], ref["P_F"])
+    history = tj.History.from_events(ref["times"], np.where(ref["detections"], 1, 0))
+    diagonal = np.arange(num_series)
+
+    state = model.init(num_series, initialization_time=ref["initialization_time"])
+    after_each = []
+    for step in range(history.num_steps):
+        state = model.update(state, history.step(step))
+        after_each.append(np.asarray(model.predict(state, ref["times"][:, step]))[diagonal, diagonal])
+    np.testing.assert_allclose(np.stack(after_each, axis=1), ref["posterior_at_observation"],
+                               atol=1e-4)
+
+    batch = model.update(model.init(num_series, initialization_time=ref["initialization_time"]),
+                         history)
+    num_queries = ref["pred_times"].shape[1]
+    for final in (state, batch):
+        predicted = np.asarray(model.predict(final, ref["pred_times"].ravel()))
+        predicted = predicted.reshape(num_series, num_series, num_queries)[diagonal, diagonal]
+        np.testing.assert_allclose(predicted, ref["pred"], atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(model.predict(state, 1000.0)),
+                                  np.asarray(model.predict(batch, 1000.0)))
+
+
+def test_log_e1_is_accurate_and_never_underflows():
+    x = np.geomspace(1e-9, 80.0, 4000)
+    np.testing.assert_allclose(np.asarray(log_e1(x)), np.log(special.exp1(x)), atol=2e-6,
+                               rtol=2e-7)
+    huge = np.array([1e3, 1e6, 1e9], np.float32)
+    # log E1(x) = -x - log x - 1/x + O(1/x^2), far below what E1 itself could represent.
+    np.testing.assert_allclose(np.asarray(log_e1(huge)), -huge - np.log(huge) - 1 / huge, rtol=1e-6)
+
+
+def test_survives_where_the_prior_underflows():
+    """After 2e6 s at lambda_l = 1e-4 the prior S(t) ~ e^-200 is far below float32 (E1 itself
+    underflows); the log-space filter still gives the posterior of a float64 log-space computation."""
+    times = np.arange(0.0, 2e6, 2000.0)
+    detected = np.ones(len(times), bool)
+    detected[3::7] = False
+    model = tj.models.persistence(1e-4, 1e-3, 0.1, 0.05)
+    history = tj.History.from_events(times[None], np.where(detected, 1, -1)[None])
+    query = times[-1] + np.array([0.0, 50.0, 5000.0])
+    posterior = np.asarray(model.predict(tj.fit(model, history), query))[0]
+    expected = [np.exp(_log_posterior_float64(times, detected, 1e-4, 1e-3, 0.1, 0.05, q))
+                for q in query]
+    np.testing.assert_allclose(posterior, expected, atol=1e-4)
+    assert posterior[0] > 0.9  # detected nearly every time: it is still there
+    assert posterior[2] < posterior[1] < posterior[0]
+
+
+def _log_posterior_float64(times, detected, lambda_l, lambda_u, p_m, p_f, query):
+    """The same recursion in float64 log space with scipy's exponentially scaled E1 (exp1(x) e^x)."""
+    def log_s(t):
+        if t <= 0:
+            return 0.0
+        low, high = lambda_l * t, lambda_u * t
+        log_low = np.log(special.exp1(low) * np.exp(low)) - low if low < 500 else \
+            -low - np.log(low) - 1 / low
+        log_high = -high - np.log(high) - 1 / high + 2 / high ** 2 if high > 500 else \
+            np.log(special.exp1(high))
+        return log_low + np.log1p(-np.exp(log_high - log_low)) - np.log(np.log(lambda_u / lambda_l))
+
+    start = times[0]
+    log_likelihood, log_lower, previous = 0.0, -np.inf, 0.0
+    for t, hit in zip(times, detected):
+        now = log_s(t - start)
+        gap = previous + np.log1p(-np.exp(now - previous)) if now < previous else -np.inf
+        log_lower = np.log(p_f if hit else 1 - p_f) + np.logaddexp(log_lower, log_likelihood + gap)
+        log_likelihood += np.log(1 - p_m if hit else p_m)
+        previous = now
+    log_evidence = np.logaddexp(log_lower, log_likelihood + previous)
+    return log_likelihood + log_s(query - start) - log_evidence
+
+
+def test_agrees_with_float64_on_random_series():
+    rng = np.random.default_rng(3)
+    num_series, num_steps = 12, 30
+    times = np.sort(rng.uniform(0, 5e4, (num_series, num_steps)), axis=1)
+    states = rng.choice([-1, 0, 1], (num_series, num_steps), p=[0.2, 0.3, 0.5])
+    lambda_l = rng.uniform(1e-6, 1e-5, num_series)
+    lambda_u = lambda_l * rng.uniform(10, 1000, num_series)
+    p_m, p_f = rng.uniform(0.05, 0.4, num_series), rng.uniform(0.01, 0.2, num_series)
+    model = tj.models.persistence(lambda_l, lambda_u, p_m, p_f)
+    history = tj.History.from_events(times, states)
+    query = times.max() + 3600.0
+    actual = np.asarray(model.predict(tj.fit(model, history), query))
+    expected = [float64_filter(times[i], states[i] == 1, lambda_l[i], lambda_u[i], p_m[i], p_f[i],
+                               times[i, 0], query) for i in range(num_series)]
+    np.testing.assert_allclose(actual, expected, atol=1e-4)
+
+
+def test_unmatched_and_mismatched_are_both_misses():
+    times = np.array([[0.0, 100.0, 200.0]] * 2)
+    model = tj.models.persistence(1e-6, 1e-3, 0.2, 0.05)
+    scores = model.predict(tj.fit(model, tj.History.from_events(times, [[1, 0, -1], [1, -1, 0]])),
+                           300.0)
+    assert scores[0] == scores[1]
+
+
+def test_initialization_time_sets_the_prior():
+    model = tj.models.persistence(1e-6, 1e-3, 0.2, 0.05)
+    start = 1.7e9 + np.array([0.0, 5000.0])
+    state = model.init(2, initialization_time=start)
+    query = 1.7e9 + 1e4
+    expected = [float64_filter([], [], 1e-6, 1e-3, 0.2, 0.05, s, query) for s in start]
+    np.testing.assert_allclose(np.asarray(model.predict(state, query)), expected, atol=1e-5)
+    # Observations before the initialization time are out of order.
+    with pytest.raises(ValueError, match="before the state's latest"):
+        model.update(state, tj.History.from_events([[1.7e9 + 100.0], [1.7e9 + 100.0]], [[1], [1]]))
+
+
+def test_out_of_order_observations_raise():
+    model = tj.models.persistence(1e-6, 1e-3, 0.2, 0.05)
+    with pytest.raises(ValueError, match=r"times\[0, 2\] = 50.0 is earlier than 100.0"):
+        tj.fit(model, tj.History.from_events([[0.0, 100.0, 50.0]], [[1, 1, 1]]))
+    maps = tj.History.from_maps([[0.0, 10.0], [5.0, 1.0]], [[1, 1], [1, 0]], [0, 1])
+    with pytest.raises(ValueError, match=r"visit_times\[1, 1\]"):
+        tj.fit(model, maps)
+    state = tj.fit(model, tj.History.from_events([[0.0, 100.0]], [[1, 1]]))
+    with pytest.raises(ValueError, match="before the state's latest observation or initialization time 100.0"):
+        model.update(state, tj.History.from_events([[99.0]], [[1]]))
+    # Masked steps and equal times are fine.
+    tj.fit(model, tj.History.from_events([[0.0, 500.0, 100.0, 100.0]], [[1, 1, 0, 1]],
+                                         mask=[[1, 0, 1, 1]]))
+    model.update(state, tj.History.from_events([[100.0]], [[0]]))
+
+
+def test_bad_init_options_raise():
+    model = tj.models.persistence([1e-6, 2e-6], 1e-3, 0.2, 0.05)
+    with pytest.raises(ValueError, match="num_features"):
+        model.init(3)
+    with pytest.raises(ValueError, match="initialization_time"):
+        model.init(2, initialization_time=[0.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"initialization_time\[1\] = nan"):
+        model.init(2, initialization_time=[0.0, np.nan])
+    with pytest.raises(TypeError, match="takes no options"):
+        tj.models.sum().init(2, initialization_time=0.0)
