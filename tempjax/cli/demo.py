@@ -74,8 +74,9 @@ def register(commands) -> None:
                     "--train-days, predict the later traversals and print how well each model's "
                     "scores pick the features that were then matched correctly.")
     add_route_arguments(parser)
-    parser.add_argument("--train-days", type=int, default=21,
-                        help="days used for fitting; the later days are predicted (default: 21)")
+    parser.add_argument("--train-days", type=int,
+                        help="days used for fitting; the later days are predicted (default: "
+                             "three quarters of --days, rounded down)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(run=run)
 
@@ -84,7 +85,8 @@ def run(args) -> int:
     started = time.perf_counter()
     route = route_from_args(args)
     print(describe(route))
-    experiment = prepare(route, args.train_days, MODELS, show_progress=not args.no_progress)
+    train_days = args.days * 3 // 4 if args.train_days is None else args.train_days
+    experiment = prepare(route, train_days, MODELS, show_progress=not args.no_progress)
     for make_table in TABLES:
         print()
         print(format_table(make_table(experiment)))

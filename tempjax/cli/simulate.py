@@ -44,7 +44,7 @@ def add_route_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--traversals-per-day", type=int, default=defaults["traversals_per_day"],
                        help="traversals each day, at varying hours (default: "
                             f"{defaults['traversals_per_day']})")
-    group.add_argument("--start", type=parse_time, default=float(START),
+    group.add_argument("--start", default=str(START),
                        help="midnight of the first day: unix seconds or an ISO date "
                             "(default: 2024-04-01)")
 
@@ -52,7 +52,7 @@ def add_route_arguments(parser: argparse.ArgumentParser) -> None:
 def route_from_args(args) -> SimulatedRoute:
     return simulate_route(num_maps=args.maps, features_per_map=args.features_per_map,
                           days=args.days, traversals_per_day=args.traversals_per_day,
-                          seed=args.seed, start=args.start)
+                          seed=args.seed, start=parse_time(args.start))
 
 
 def describe(route: SimulatedRoute) -> str:
