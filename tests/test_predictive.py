@@ -15,7 +15,7 @@ def pairwise_auc(scores, outcomes):
 
 
 def expected_top_precision(scores, outcomes, fraction):
-    """Precision of the ceil(fraction n) best entries, tied entries at the cut sharing the places."""
+    """Precision of the ceil(fraction n) best entries; entries tied at the cut share the places."""
     places = int(np.ceil(fraction * len(scores)))
     cut = np.sort(scores)[::-1][places - 1]
     above = scores > cut

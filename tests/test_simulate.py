@@ -1,4 +1,4 @@
-"""The simulated route: shapes, determinism, realistic timing, behaviours and consistent ground truth."""
+"""The simulated route: shapes, determinism, timing, behaviours and consistent ground truth."""
 import numpy as np
 import pytest
 

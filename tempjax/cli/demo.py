@@ -137,10 +137,11 @@ def model_table(experiment: Experiment) -> Table:
                f"({experiment.train.num_steps} traversals)"),
         header=["model", "AUC", "top-half precision", "Brier", "log loss", "fit+predict s"],
         rows=rows,
-        notes=(f"AUC: of the score vs 'matched correctly' over all (feature, later visit) pairs; "
-               f"top-half precision: share matched correctly among the better-scored half of each "
+        notes=("AUC: of the score vs 'matched correctly' over all (feature, later visit) pairs; "
+               "top-half precision: share matched correctly among the better-scored half of each "
                f"map at each visit (the share over all features is {base_rate:.3f}); Brier and log "
-               f"loss for models whose scores are probabilities.",))
+               "loss for models whose scores are probabilities; fit+predict s: wall time, JAX "
+               "compilation included.",))
 
 
 def _predictive_metrics(experiment: Experiment, scores, probabilistic: bool) -> list:

@@ -1,11 +1,12 @@
-"""A synthetic teach-and-repeat route with ground truth: feature behaviours, heading shifts, match dx.
+"""A synthetic teach-and-repeat route with ground truth: feature behaviours, heading shifts, dx.
 
 Generative model (every draw from one `numpy.random.Generator(seed)`, vectorised over features and
 traversals):
 
 - Route: `num_maps` local maps, `features_per_map` features each (keypoints drawn in an image of
-  `image_size` pixels). Traversal k happens on day `k // traversals_per_day` in the k-th slot of the
-  working day (06:00-22:00 on the simulation's clock), at a random time within its slot; map m is
+  `image_size` pixels). The working day (06:00-22:00 on the simulation's clock) has
+  `traversals_per_day` equal slots; traversal k happens on day `k // traversals_per_day` in slot
+  `k % traversals_per_day`, at a random time within the slot; map m is
   visited `map_interval` x U(0.5, 1.5) seconds after map m - 1. With probability
   `abort_probability` a traversal stops at a random map (the later maps are not visited).
 - Conditions: every traversal has a quality c = 1 - 0.4 Beta(2, 5) (weather, light) that scales
@@ -18,8 +19,9 @@ traversals):
   probability e of a false match while the feature is absent; noisy features have low d, high w, e.
 - Outcome of feature f at a visit at time t with presence probability a(t):
   P(+1) = a d c (1 - w), P(-1) = a d c w + (1 - a) e, P(0) = the rest. `match_probability` is P(+1).
-- Heading: the true shift of map m at traversal k (px, `dx = x_map - x_view` of a correct match) is a
-  smooth random walk along the route with standard deviation `shift_std`. A correct match has dx =
+- Heading: the true shift of map m at traversal k (px, `dx = x_map - x_view` of a correct match)
+  varies smoothly along the route (a moving sum of white noise over 11 maps) with standard deviation
+  `shift_std`. A correct match has dx =
   shift + normal(0, pixel_noise) (truncated inside the tolerance); an incorrect one pairs the map
   keypoint with a uniformly random view column outside the tolerance band, so labelling the matches
   against the true shift with `tolerance` gives back exactly the states.

@@ -1,9 +1,9 @@
 """How well scores predict binary outcomes: ROC AUC, precision of the top fraction, Brier, log loss.
 
-Every function takes `scores` (or probabilities) of any shape, e.g. [N] or [F, Q], `outcomes` of the
-same shape (bool or 0/1: 1 = the event happened, e.g. the feature was matched correctly), and an
-optional boolean `mask` of the same shape selecting the entries to use. Entries are pooled; the result
-is a Python float, NaN when it is undefined (nothing selected, or AUC with a single class).
+Every function takes `scores` (or probabilities) of any shape, e.g. [N] or [F, Q], `outcomes` of
+the same shape (bool or 0/1: 1 = the event happened, e.g. the feature was matched correctly), and
+an optional boolean `mask` of the same shape selecting the entries to use. Entries are pooled; the
+result is a Python float, NaN when it is undefined (nothing selected, or AUC with a single class).
 """
 from __future__ import annotations
 
@@ -109,7 +109,7 @@ def _mask(mask, shape) -> np.ndarray:
 
 
 def _group_ids(groups, shape) -> np.ndarray:
-    """int64 ids of shape `shape`: one selection per (group, column) for 2-D scores with [F] groups."""
+    """int64 ids of shape `shape`; for 2-D scores with [F] groups, one id per (group, column)."""
     columns = shape[1] if len(shape) == 2 else 1
     if groups is None:
         ids = np.zeros(shape[:1], np.int64) if len(shape) == 2 else np.zeros(shape, np.int64)
