@@ -23,6 +23,7 @@ class Row:
     runs_s: list = dataclasses.field(default_factory=list)
     numpy_runs_s: list = dataclasses.field(default_factory=list)
     notes: dict = dataclasses.field(default_factory=dict)
+    stream_s: float | None = None  # one streaming pass over the same input (memory bandwidth)
 
     @property
     def throughput(self) -> float:
@@ -33,8 +34,14 @@ class Row:
         """How many times faster than numpy (median over median)."""
         return None if self.numpy_s is None else self.numpy_s / self.run_s
 
+    @property
+    def stream_ratio(self) -> float | None:
+        """How many streaming passes the median run takes."""
+        return None if self.stream_s is None else self.run_s / self.stream_s
+
     def as_dict(self) -> dict:
-        return {**dataclasses.asdict(self), "throughput": self.throughput, "ratio": self.ratio}
+        return {**dataclasses.asdict(self), "throughput": self.throughput, "ratio": self.ratio,
+                "stream_ratio": self.stream_ratio}
 
 
 def time_jax(function: Callable, *args, repeats: int = 5) -> tuple[float, list[float]]:
@@ -47,6 +54,18 @@ def time_jax(function: Callable, *args, repeats: int = 5) -> tuple[float, list[f
 
 def time_numpy(function: Callable, *args, repeats: int = 3) -> list[float]:
     return _repeat(lambda: function(*args), repeats)
+
+
+def time_interleaved(calls: dict[str, Callable], repeats: int) -> dict[str, list[float]]:
+    """Seconds of each zero-argument call, `repeats` rounds of one call each (jax results waited
+    for): on a shared machine every candidate then sees the same background load."""
+    seconds = {name: [] for name in calls}
+    for _ in range(repeats):
+        for name, call in calls.items():
+            start = time.perf_counter()
+            jax.block_until_ready(call())
+            seconds[name].append(time.perf_counter() - start)
+    return seconds
 
 
 def _repeat(call: Callable, repeats: int) -> list[float]:
@@ -65,12 +84,19 @@ def median(values) -> float:
 def format_table(rows: list[Row]) -> str:
     header = ("benchmark", "case", "features", "obs", "compile s", "run ms", "feat*obs/s",
               "numpy ms", "x numpy")
+    streams = any(row.stream_s is not None for row in rows)
+    if streams:
+        header += ("stream ms", "/ stream")
     lines = [header]
     for row in rows:
-        lines.append((row.benchmark, row.case, f"{row.features:.0e}", str(row.observations),
-                      f"{row.compile_s:.2f}", f"{row.run_s * 1e3:.1f}", f"{row.throughput:.3g}",
-                      "-" if row.numpy_s is None else f"{row.numpy_s * 1e3:.1f}",
-                      "-" if row.ratio is None else f"{row.ratio:.1f}"))
+        line = (row.benchmark, row.case, f"{row.features:.0e}", str(row.observations),
+                f"{row.compile_s:.2f}", f"{row.run_s * 1e3:.1f}", f"{row.throughput:.3g}",
+                "-" if row.numpy_s is None else f"{row.numpy_s * 1e3:.1f}",
+                "-" if row.ratio is None else f"{row.ratio:.1f}")
+        if streams:
+            line += ("-" if row.stream_s is None else f"{row.stream_s * 1e3:.1f}",
+                     "-" if row.stream_ratio is None else f"{row.stream_ratio:.2f}")
+        lines.append(line)
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     return "\n".join("  ".join(cell.rjust(w) if i >= 2 else cell.ljust(w)
                                for i, (cell, w) in enumerate(zip(line, widths))) for line in lines)

@@ -54,12 +54,31 @@ class History:
     def __init__(self, states, offsets, mask, origin, feature_map=None, keypoints=None, ids=None):
         # Trusted constructor: the public builders validate first. A state or time where the mask says
         # nothing was observed is not an observation; both are stored as 0.
+        # The arrays are stored once, already padded to the shape buckets and 64-byte aligned, so the
+        # kernels take them as they are: no padding copy per call, and on the CPU the device adopts
+        # the host memory without a copy. The public views are the unpadded corners.
+        features, steps = states.shape
+        rows = len(mask)
+        padded_features = bucket(features)
+        padded_rows = padded_features if feature_map is None else bucket(rows)
+        padded_steps = bucket(steps)
+        padded_states = _aligned_zeros((padded_features, padded_steps), np.int8)
+        padded_offsets = _aligned_zeros((padded_rows, padded_steps), np.float32)
+        padded_mask = _aligned_zeros((padded_rows, padded_steps), np.bool_)
         feature_mask = mask if feature_map is None else mask[feature_map]
-        self._states = np.where(feature_mask, states, np.int8(0)).astype(np.int8)
-        self._offsets = np.where(mask, offsets, np.float32(0)).astype(np.float32)
-        self._mask = mask
+        np.copyto(padded_states[:features, :steps], states, where=feature_mask)
+        np.copyto(padded_offsets[:rows, :steps], offsets, where=mask)
+        padded_mask[:rows, :steps] = mask
+        padded_group = None
+        if feature_map is not None:
+            padded_group = _aligned_zeros((padded_features,), np.int32)
+            padded_group[:features] = feature_map
+        self._padded = Observations(padded_states, padded_offsets, padded_mask, padded_group)
+        self._states = padded_states[:features, :steps]
+        self._offsets = padded_offsets[:rows, :steps]
+        self._mask = padded_mask[:rows, :steps]
         self._origin = int(origin)
-        self._feature_map = feature_map
+        self._feature_map = None if feature_map is None else padded_group[:features]
         self._keypoints = keypoints
         self._ids = ids
 
@@ -186,10 +205,21 @@ class History:
     def observations(self, pad: bool = False, num_features: int | None = None) -> Observations:
         """The arrays for the kernels, padded to shape buckets when `pad` (padding adds masked steps,
         empty maps and zero-state features, which change no result)."""
-        obs = Observations(self._states, self._offsets, self._mask, self._feature_map)
         if not pad:
-            return obs
-        return pad_observations(obs, num_features or bucket(self.num_features))
+            return Observations(self._states, self._offsets, self._mask, self._feature_map)
+        num_features = bucket(self.num_features) if num_features is None else num_features
+        stored = len(self._padded.states)
+        if num_features > stored:
+            return pad_observations(self._padded, num_features)
+        if num_features < self.num_features:
+            raise ValueError(f"num_features = {num_features} is less than the history's "
+                             f"{self.num_features}")
+        if num_features == stored:
+            return self._padded
+        rows = slice(None) if self.layout == "maps" else slice(num_features)
+        states, times, mask, group = self._padded
+        return Observations(states[:num_features], times[rows], mask[rows],
+                            None if group is None else group[:num_features])
 
     def __repr__(self) -> str:
         maps = f", num_maps={self.num_maps}" if self.num_maps is not None else ""
@@ -317,6 +347,15 @@ def pad_observations(obs: Observations, num_features: int) -> Observations:
     mask = np.pad(obs.mask, ((0, padded_rows - rows), (0, extra_steps)))
     group = None if obs.group is None else np.pad(obs.group, (0, num_features - features))
     return Observations(states, times, mask, group)
+
+
+def _aligned_zeros(shape: tuple, dtype, alignment: int = 64) -> np.ndarray:
+    """Zeros whose data starts on an `alignment`-byte boundary (XLA adopts such host arrays)."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    raw = np.zeros(size + alignment, np.uint8)
+    start = -raw.ctypes.data % alignment
+    return raw[start:start + size].view(dtype).reshape(shape)
 
 
 def _same(a, b) -> bool:

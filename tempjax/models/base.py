@@ -8,6 +8,7 @@ layouts behave the same for all of them.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -112,8 +113,7 @@ def make_model(name: str, params: dict, kernel: Kernel,
         _check_state(state)
         offsets, scalar = prediction_offsets(times, state.reference)
         scores = predict_compiled(state.stats, jnp.asarray(_pad_queries(offsets)))
-        scores = scores[: state.num_features, : len(offsets)]
-        return scores[:, 0] if scalar else scores
+        return _slice_scores(scores, state.num_features, len(offsets), scalar)
 
     return TemporalModel(init, update, predict, name, dict(params), kernel)
 
@@ -131,8 +131,10 @@ def device_observations(history: History, num_features: int, reference: int) -> 
     if shift:
         # Exact in float64 before the one rounding to float32.
         times = np.where(obs.mask, times.astype(np.float64) + shift, 0).astype(np.float32)
-    return Observations(jnp.asarray(obs.states), jnp.asarray(times), jnp.asarray(obs.mask),
-                        None if obs.group is None else jnp.asarray(obs.group))
+    # device_put, not jnp.asarray: on the CPU it adopts the history's aligned arrays without a copy.
+    return Observations(jax.device_put(obs.states), jax.device_put(times),
+                        jax.device_put(obs.mask),
+                        None if obs.group is None else jax.device_put(obs.group))
 
 
 def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
@@ -146,6 +148,13 @@ def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
     _checks.check_finite("times", array)
     scalar = array.ndim == 0
     return to_offsets(np.atleast_1d(array), reference or 0), scalar
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _slice_scores(scores: jax.Array, num_features: int, num_queries: int, scalar: bool):
+    """The real features' scores, [F] (scalar time) or [F, Q]: one slicing call, like an eager slice
+    compiled per shape, instead of two."""
+    return scores[:num_features, 0] if scalar else scores[:num_features, :num_queries]
 
 
 def _pad_queries(offsets: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from .. import _checks
 from ..history import Observations
@@ -25,9 +26,35 @@ def _init(num_features: int) -> Counts:
 
 def _update(counts: Counts, obs: Observations) -> Counts:
     # States are 0 wherever nothing was observed, so the mask is not needed.
-    matched = jnp.sum(obs.states == 1, axis=1, dtype=jnp.int32)
-    mismatched = jnp.sum(obs.states == -1, axis=1, dtype=jnp.int32)
-    return Counts(counts.matched + matched, counts.mismatched + mismatched)
+    nonzero, mismatched = tally(obs.states)
+    return Counts(counts.matched + nonzero - mismatched, counts.mismatched + mismatched)
+
+
+def tally(states: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(number of nonzero states, number of -1 states) of every row of int8 `states` [F, T].
+
+    Counting `states == 1` with an int32 sum widens every byte, which XLA:CPU does several times
+    slower than it reads the array. Instead the bytes 0x01 (+1) and 0xFF (-1), masked with 0x11,
+    become a nibble pair (low: observed and nonzero, high: -1); groups of up to 8 rows of 16 bytes
+    are summed in uint8 (at most 8 per nibble, so no carry), and only the 16 times smaller result
+    is widened and summed, both counts packed in one int32 while they fit in 16 bits.
+    """
+    features, steps = states.shape
+    codes = lax.bitcast_convert_type(states, jnp.uint8) & jnp.uint8(0x11)
+    if steps % _LANES == 0 and steps > _LANES:
+        rows = steps // _LANES
+        group = max(d for d in range(1, _GROUP + 1) if rows % d == 0)
+        codes = jnp.sum(codes.reshape(features, rows // group, group, _LANES), axis=2,
+                        dtype=jnp.uint8).reshape(features, -1)
+    wide = codes.astype(jnp.int32)
+    if steps < 1 << 15:
+        packed = jnp.sum((wide & 15) + ((wide >> 4) << 16), axis=1)
+        return packed & 0xFFFF, packed >> 16
+    return jnp.sum(wide & 15, axis=1), jnp.sum(wide >> 4, axis=1)
+
+
+_LANES = 16  # bytes summed side by side
+_GROUP = 8   # rows summed per nibble (at most 15)
 
 
 def _counting_model(name: str, params: dict, score) -> TemporalModel:
