@@ -1,5 +1,5 @@
 """tempjax: temporally local maps for teach-and-repeat navigation, as JAX kernels."""
-from . import datasets, evaluation, models, vision
+from . import datasets, evaluation, heading, models, strategies, vision
 from .history import KEYPOINT_FIELDS, History, Observations
 from .io import read_history, write_history
 from .models import ModelState, TemporalModel, fit
@@ -7,5 +7,6 @@ from .models import ModelState, TemporalModel, fit
 __version__ = "0.1.0"
 
 __all__ = ["History", "Observations", "KEYPOINT_FIELDS", "ModelState", "TemporalModel", "fit",
-           "datasets", "evaluation", "models", "vision", "read_history", "write_history",
+           "datasets", "evaluation", "heading", "models", "strategies", "vision", "read_history",
+           "write_history",
            "__version__"]

@@ -1,6 +1,7 @@
 """Evaluation: how well scores predict the matches that later happened."""
+from . import navigation
 from .predictive import brier_score, log_loss, precision_at_fraction, roc_auc
 from .statistics import Domination, PairedTests, cdf, domination, paired_tests
 
-__all__ = ["brier_score", "log_loss", "precision_at_fraction", "roc_auc",
+__all__ = ["navigation", "brier_score", "log_loss", "precision_at_fraction", "roc_auc",
            "Domination", "PairedTests", "cdf", "domination", "paired_tests"]

@@ -1,0 +1,244 @@
+"""Heading by histogram voting over the horizontal shifts of matches (BearNav), and match labels.
+
+A match of a map feature has `dx = x_map - x_view` (px). Per local map, the shifts of its matches
+vote in `bins` bins of `bin_width` px centred on 0: bin = floor((dx + bin_width / 2) / bin_width) +
+bins // 2, clamped to [0, bins - 1] (the original C truncated toward zero, which made the centre bin
+twice as wide). The winning bin is the first maximum; the inliers are the matches with
+|dx - centre(winner)| < tolerance; the shift is the mean dx of the inliers, 0 with fewer than
+`min_inliers`. Labels: +1 inlier (matched correctly), -1 any other match, 0 unmatched.
+
+Two layouts, one kernel: `dx [..., K]` with one map per row, or `dx [..., F]` with `groups [F]`
+giving the map of every feature (the map layout of a History: no padding to the largest map).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from ._time import bucket
+
+
+class Vote(NamedTuple):
+    """shift: [..., B] float32 px (0 where fewer than `min_inliers` inliers); winner: [..., B] int32
+    winning bin; histogram: [..., B, bins] int32; inliers: bool, the shape of `dx`. B = the rows
+    of `dx` without groups, num_groups with them."""
+
+    shift: jax.Array
+    winner: jax.Array
+    histogram: jax.Array
+    inliers: jax.Array
+
+
+class VoteSettings(NamedTuple):
+    """The voting rule (BearNav defaults); static in compiled code."""
+
+    bins: int = 41
+    bin_width: float = 20.0
+    tolerance: float = 30.0
+    min_inliers: int = 3
+
+    def checked(self) -> "VoteSettings":
+        bins = _checks.count("bins", self.bins)
+        if bins % 2 == 0:
+            raise ValueError(f"bins must be odd (a bin centred on a shift of 0), got {bins}")
+        return VoteSettings(bins, _checks.positive("bin_width", self.bin_width),
+                            _checks.positive("tolerance", self.tolerance),
+                            _checks.count("min_inliers", self.min_inliers))
+
+
+def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
+                   tolerance: float = 30.0, min_inliers: int = 3, groups=None,
+                   num_groups: int | None = None) -> Vote:
+    """Vote the heading shift of every map.
+
+    dx: [..., K] px, one map per row, or [..., F] with `groups` [F] (int map ids; `num_groups`
+    maps, default max + 1). mask: bool of the shape of `dx`, the entries that are matches
+    (default: all); dx may be anything (NaN) where masked out.
+    """
+    settings = VoteSettings(bins, bin_width, tolerance, min_inliers).checked()
+    traced = not (_concrete(dx) and _concrete(mask) and _concrete(groups))
+    dx, mask = checked_matches(dx, mask)
+    rows = map_rows(dx.shape, groups, num_groups)
+    if traced:
+        return _vote_compiled(dx, mask, rows, settings)
+    # Padded to shape buckets with masked-out matches (which change nothing) so that calls of
+    # similar size share one compilation.
+    shape = dx.shape
+    count, width = int(np.prod(shape[:-1], dtype=np.int64)), shape[-1]
+    padding = ((0, bucket(count, minimum=1) - count), (0, bucket(width) - width))
+    padded_dx = jnp.pad(dx.reshape(count, width), padding)
+    padded_mask = jnp.pad(mask.reshape(count, width), padding)
+    padded_rows = rows if rows.groups is None else Rows(jnp.pad(rows.groups, padding[1]),
+                                                        rows.count)
+    result = _vote_compiled(padded_dx, padded_mask, padded_rows, settings)
+    per_map = rows.maps_shape(shape)
+    return Vote(result.shift[:count].reshape(per_map), result.winner[:count].reshape(per_map),
+                result.histogram[:count].reshape(per_map + (settings.bins,)),
+                result.inliers[:count, :width].reshape(shape))
+
+
+def label_matches(dx, mask, vote: Vote | None = None, expected=None, tolerance: float = 30.0,
+                  groups=None, num_groups: int | None = None) -> jax.Array:
+    """int8 labels of the shape of `dx`: +1 matched correctly, -1 another match, 0 unmatched.
+
+    Correct means an inlier of `vote` (the result of `histogram_vote` on the same matches), or,
+    given `expected` (the dx of a correct match per map, i.e. the true shift; [..., B] like a
+    vote's shift), |dx - expected| < tolerance. Give exactly one of the two.
+    """
+    if (vote is None) == (expected is None):
+        raise ValueError("label_matches needs exactly one of vote= (label against the vote) and "
+                         "expected= (against a known shift)")
+    dx, mask = checked_matches(dx, mask)
+    if vote is not None:
+        if tuple(vote.inliers.shape) != tuple(dx.shape):
+            raise ValueError(f"vote.inliers has shape {tuple(vote.inliers.shape)} but dx has "
+                             f"{tuple(dx.shape)}; vote on the same matches")
+        return match_states(mask, vote.inliers)
+    tolerance = _checks.positive("tolerance", tolerance)
+    rows = map_rows(dx.shape, groups, num_groups)
+    expected = _expected(expected, rows, dx.shape)
+    return match_states(mask, correct_matches(dx, mask, expected, rows, tolerance))
+
+
+# -- array-level functions (jit-able, no host checks) --------------------------------------------
+
+@jax.tree_util.register_pytree_node_class
+class Rows:
+    """Which map every match belongs to. groups None: every row of dx [..., K] is one map; else
+    groups [F] int32 gives one of `count` maps (static) to every column of dx [..., F]."""
+
+    def __init__(self, groups: jax.Array | None = None, count: int = 1):
+        self.groups = groups
+        self.count = count
+
+    def tree_flatten(self):
+        return (self.groups,), self.count
+
+    @classmethod
+    def tree_unflatten(cls, count, children):
+        return cls(children[0], count)
+
+    def maps_shape(self, shape) -> tuple:
+        """Shape of per-map values for matches of `shape`."""
+        return tuple(shape[:-1]) if self.groups is None else tuple(shape[:-1]) + (self.count,)
+
+    def ids(self, shape) -> jax.Array:
+        """int32 of `shape`: the flat index of every match's map in `maps_shape(shape)`."""
+        leading = tuple(shape[:-1])
+        batch = jnp.arange(int(np.prod(leading, dtype=np.int64)), dtype=jnp.int32)
+        batch = batch.reshape(leading + (1,))
+        if self.groups is None:
+            return jnp.broadcast_to(batch, tuple(shape))
+        return batch * self.count + self.groups
+
+    def broadcast(self, values: jax.Array) -> jax.Array:
+        """[..., B] per-map values -> per match (the shape of dx)."""
+        if self.groups is None:
+            return values[..., None]
+        return jnp.take(values, self.groups, axis=-1)
+
+    def sum(self, values: jax.Array) -> jax.Array:
+        """Per-match values -> [..., B] sums per map."""
+        if self.groups is None:
+            return jnp.sum(values, axis=-1)
+        shape = self.maps_shape(values.shape)
+        sums = jax.ops.segment_sum(values.reshape(-1), self.ids(values.shape).reshape(-1),
+                                   int(np.prod(shape, dtype=np.int64)))
+        return sums.reshape(shape)
+
+
+def vote(dx: jax.Array, mask: jax.Array, rows: Rows, settings: VoteSettings) -> Vote:
+    """`histogram_vote` on device arrays (dx float32, mask bool, both [..., K] or [..., F])."""
+    bins, width = settings.bins, np.float32(settings.bin_width)
+    centre_bin = bins // 2
+    index = jnp.floor((dx + width / np.float32(2.0)) / width) + centre_bin
+    index = jnp.clip(jnp.where(mask, index, 0.0), 0, bins - 1).astype(jnp.int32)
+    maps_shape = rows.maps_shape(dx.shape)
+    num_maps = int(np.prod(maps_shape, dtype=np.int64))
+    slots = jnp.where(mask, rows.ids(dx.shape) * bins + index, num_maps * bins)
+    histogram = jnp.zeros(num_maps * bins, jnp.int32).at[slots.reshape(-1)].add(1, mode="drop")
+    histogram = histogram.reshape(maps_shape + (bins,))
+    winner = jnp.argmax(histogram, axis=-1).astype(jnp.int32)
+    centre = (winner - centre_bin).astype(jnp.float32) * width
+    inliers = mask & (jnp.abs(dx - rows.broadcast(centre)) < np.float32(settings.tolerance))
+    count = rows.sum(inliers.astype(jnp.int32))
+    total = rows.sum(jnp.where(inliers, dx, 0.0))
+    shift = jnp.where(count >= max(settings.min_inliers, 1), total / jnp.maximum(count, 1), 0.0)
+    return Vote(shift.astype(jnp.float32), winner, histogram, inliers)
+
+
+_vote_compiled = jax.jit(vote, static_argnums=3)
+
+
+def correct_matches(dx, mask, expected, rows: Rows, tolerance: float) -> jax.Array:
+    """bool: matches with |dx - expected of their map| < tolerance."""
+    return mask & (jnp.abs(dx - rows.broadcast(expected)) < np.float32(tolerance))
+
+
+def match_states(mask, correct) -> jax.Array:
+    """int8: +1 where correct, -1 other matches, 0 unmatched."""
+    return jnp.where(mask, jnp.where(correct, 1, -1), 0).astype(jnp.int8)
+
+
+# -- validation ---------------------------------------------------------------------------------
+
+def _concrete(value) -> bool:
+    return not isinstance(value, jax.core.Tracer)
+
+
+def checked_matches(dx, mask):
+    """(dx float32, mask bool) checked on the host where concrete."""
+    if _concrete(dx):
+        dx = _checks.as_numeric("dx", dx)
+        if dx.ndim == 0:
+            raise ValueError("dx must have at least 1 dimension (matches last), got a scalar")
+        if mask is None:
+            mask = np.ones(dx.shape, bool)
+        elif _concrete(mask):
+            mask = _checks.as_mask("mask", mask, dx.shape)
+        if _concrete(mask):
+            _checks.check_finite("dx", dx, where=mask)
+        return jnp.asarray(dx, jnp.float32), jnp.asarray(mask, bool)
+    if mask is None:
+        mask = jnp.ones(dx.shape, bool)
+    if tuple(mask.shape) != tuple(dx.shape):
+        raise ValueError(f"mask must have shape {tuple(dx.shape)}, got {tuple(mask.shape)}")
+    return dx.astype(jnp.float32), mask.astype(bool)
+
+
+def map_rows(shape, groups, num_groups) -> Rows:
+    if groups is None:
+        if num_groups is not None:
+            raise ValueError("num_groups needs groups")
+        return Rows()
+    if num_groups is not None:
+        num_groups = _checks.count("num_groups", num_groups)
+    if _concrete(groups):
+        groups = _checks.as_numeric("groups", groups, ndim=1)
+        _checks.check_same("len(groups)", len(groups), "dx.shape[-1]", shape[-1])
+        if num_groups is None:
+            num_groups = int(groups.max()) + 1 if groups.size else 1
+        groups = _checks.as_indices("groups", groups, max(num_groups, 1))
+    else:
+        if groups.ndim != 1 or groups.shape[0] != shape[-1]:
+            raise ValueError(f"groups must have shape ({shape[-1]},), got {tuple(groups.shape)}")
+        if num_groups is None:
+            raise ValueError("inside compiled code give num_groups with groups")
+    return Rows(jnp.asarray(groups, jnp.int32), max(num_groups, 1))
+
+
+def _expected(expected, rows: Rows, shape):
+    """The true shift per map, broadcast to the per-map shape of matches of `shape`."""
+    if _concrete(expected):
+        expected = _checks.as_numeric("expected", expected)
+        _checks.check_finite("expected", expected)
+    per_map = rows.maps_shape(shape)
+    try:
+        return jnp.broadcast_to(jnp.asarray(expected, jnp.float32), per_map)
+    except ValueError:
+        raise ValueError(f"expected has shape {tuple(np.shape(expected))}; it must broadcast to "
+                         f"the per-map shape {per_map} (one true shift per map)") from None

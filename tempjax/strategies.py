@@ -1,0 +1,508 @@
+"""Selection strategies: scores -> a boolean mask of the features worth matching now.
+
+Every strategy takes `scores [..., F]` and optional `groups` ([F] or [..., F]: the local map of each
+feature; selection happens inside each map) and returns a bool mask of the shape of `scores`.
+Leading axes are independent batches (e.g. visits or configurations); `n` may differ per batch.
+
+Per-map selection is a segmented radix select, not a sort: scores become order-preserving unsigned
+keys and every map's threshold key is fixed digit by digit from the top, with one histogram
+(a scatter-add over all features) per digit. That is O(F) per digit with no padding to the largest
+map; ties at a map's threshold are then broken by the index with the same select on index keys,
+only when some map needs it.
+
+On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
+[0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
+counts as the lowest score.
+"""
+from __future__ import annotations
+
+import numbers
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import _checks
+from ._time import bucket
+
+KINDS = ("all", "n_best", "quantile", "monte_carlo")
+
+# Monte-Carlo weight of a map's lowest score, so that every feature can be drawn.
+DEFAULT_EPS = 1e-6
+
+
+# -- the strategies -------------------------------------------------------------------------------
+
+def all(scores, groups=None, num_groups=None) -> jax.Array:  # noqa: A001 - the strategy's name
+    """Every feature (the unfiltered baseline)."""
+    batch = _Batch.of(scores, groups, num_groups)
+    return jnp.ones(batch.shape, bool)
+
+
+def n_best(scores, n, groups=None, num_groups=None) -> jax.Array:
+    """The `n` highest scores of every map (ties: the lower index first); a map with at most `n`
+    features keeps them all. `n`: an int, or ints of the leading shape of `scores`."""
+    batch = _Batch.of(scores, groups, num_groups)
+    n = _count_parameter("n", n, batch.leading)
+    return batch.restore(_n_best(batch.scores, n.reshape(-1), batch.groups, batch.num_groups))
+
+
+def quantile(scores, p, groups=None, num_groups=None) -> jax.Array:
+    """The features whose score is >= the p-quantile of their map's scores (p = the fraction
+    discarded; ties are kept).
+
+    The p-quantile is numpy's default ('linear'): with the map's s scores in ascending order x_0..,
+    h = p (s - 1) and q = x_floor(h) + (h - floor(h)) (x_ceil(h) - x_floor(h)). As q > x_floor(h)
+    whenever x_ceil(h) > x_floor(h), `score >= q` is exactly `score >= x_ceil(h)`, which is what is
+    computed (no interpolation rounding). h within a relative 1e-6 of an integer counts as that
+    integer (so p = 0.7 of 11 scores is x_7 as in exact arithmetic, not x_8 as float rounding of
+    0.7 x 10 would give). Interpolating from x_floor(h) = -inf gives q = -inf (numpy gives NaN or
+    -inf there). `p`: a float in [0, 1], or floats of the leading shape of `scores`.
+    """
+    batch = _Batch.of(scores, groups, num_groups)
+    p = _probability_parameter("p", p, batch.leading)
+    return batch.restore(_quantile(batch.scores, p.reshape(-1), batch.groups, batch.num_groups))
+
+
+def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAULT_EPS
+                ) -> jax.Array:
+    """`n` distinct features of every map drawn without replacement with probability proportional
+    to `score - min(score of the map) + eps` (roulette wheel), by Gumbel-top-k: the `n` best of
+    `log(weight) + Gumbel noise`. Deterministic for a `key` (a jax.random key) and the shape of
+    `scores`. Maps with at most `n` features keep them all. -inf scores have weight 0 (drawn only
+    when nothing else is left); +inf scores are drawn first.
+    """
+    batch = _Batch.of(scores, groups, num_groups)
+    n = _count_parameter("n", n, batch.leading)
+    eps = _checks.positive("eps", eps)
+    return batch.restore(_monte_carlo(batch.scores, n.reshape(-1), _random_key(key),
+                                      batch.groups, batch.num_groups, eps))
+
+
+# -- kernels on [R, F] rows (jit-able; groups None: one map per row) ---------------------------
+
+@partial(jax.jit, static_argnums=3)
+def _n_best(scores, n, groups, num_groups):
+    segments = _segments(scores.shape, groups, num_groups)
+    want = jnp.minimum(n[:, None], segments.sizes)
+    return _top(_keys(scores), segments, want).reshape(scores.shape)
+
+
+@partial(jax.jit, static_argnums=3)
+def _quantile(scores, p, groups, num_groups):
+    segments = _segments(scores.shape, groups, num_groups)
+    sizes = segments.sizes
+    position = p[:, None] * jnp.maximum(sizes - 1, 0).astype(jnp.float32)
+    nearest = jnp.round(position)
+    snapped = jnp.abs(position - nearest) <= 1e-6 * jnp.maximum(nearest, 1.0)
+    # Interpolating from x_floor(h) = -inf gives q = -inf: every score is kept.
+    lowest = jnp.floor(position)
+    is_minus_infinite = (scores == -jnp.inf).reshape(-1)
+    minus_infinite = lax.cond(
+        jnp.any(is_minus_infinite),
+        lambda: jax.ops.segment_sum(is_minus_infinite.astype(jnp.int32), segments.ids,
+                                    segments.count).reshape(sizes.shape),
+        lambda: jnp.zeros(sizes.shape, jnp.int32))
+    rank = jnp.where(snapped, nearest,
+                     jnp.where(minus_infinite > lowest, lowest, jnp.ceil(position)))
+    want = jnp.where(sizes > 0, sizes - rank.astype(jnp.int32), 0)
+    keys = _keys(scores)
+    threshold, _, _ = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
+    return (keys >= _per_feature(threshold, segments)).reshape(scores.shape)
+
+
+@partial(jax.jit, static_argnums=(4, 5))
+def _monte_carlo(scores, n, key, groups, num_groups, eps):
+    segments = _segments(scores.shape, groups, num_groups)
+    flat = scores.reshape(-1).astype(jnp.float32)
+    finite = jnp.isfinite(flat)
+    lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids, segments.count)
+    weights = jnp.where(finite, flat - _per_feature(lowest, segments) + np.float32(eps),
+                        jnp.where(flat == jnp.inf, jnp.inf, 0.0))
+    # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
+    # changes the draw of a feature.
+    rows, width = scores.shape
+    noise = jax.random.gumbel(key, (rows, bucket(width)), jnp.float32)[:, :width]
+    perturbed = jnp.log(weights) + noise.reshape(-1)
+    want = jnp.minimum(n[:, None], segments.sizes)
+    return _top(_keys(perturbed), segments, want).reshape(scores.shape)
+
+
+# -- strategies as values ---------------------------------------------------------------------------
+
+@jax.tree_util.register_pytree_node_class
+class Strategy:
+    """A strategy with its parameters, for compiled code: `kind` is static, `parameter` (n or p) a
+    traced array, so every n (or p) of a kind shares one compiled function.
+
+    `select(scores, groups, num_groups, key)` applies it; `key` is used by 'monte_carlo' only.
+    """
+
+    def __init__(self, kind: str, parameter=0.0, eps: float = DEFAULT_EPS):
+        self.kind = kind
+        self.parameter = parameter
+        self.eps = eps
+
+    def tree_flatten(self):
+        return (self.parameter,), (self.kind, self.eps)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(aux[0], children[0], aux[1])
+
+    def select(self, scores, groups=None, num_groups=None, key=None) -> jax.Array:
+        if self.kind == "all":
+            return all(scores, groups, num_groups)
+        if self.kind == "n_best":
+            return n_best(scores, self.parameter, groups, num_groups)
+        if self.kind == "quantile":
+            return quantile(scores, self.parameter, groups, num_groups)
+        if key is None:
+            raise ValueError("the monte_carlo strategy needs a random key")
+        return monte_carlo(scores, self.parameter, key, groups, num_groups, self.eps)
+
+    @property
+    def label(self) -> str:
+        """'all', 'n_best(n=500)', 'quantile(p=0.5)', 'monte_carlo(n=500)'."""
+        if self.kind == "all":
+            return "all"
+        name = "p" if self.kind == "quantile" else "n"
+        value = np.asarray(self.parameter)
+        text = f"{value.item():g}" if value.ndim == 0 else str(value.tolist())
+        return f"{self.kind}({name}={text})"
+
+    def __repr__(self) -> str:
+        return f"Strategy({self.label})"
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Strategy):
+            return NotImplemented
+        return (self.kind, self.eps) == (other.kind, other.eps) and bool(
+            np.all(np.asarray(self.parameter) == np.asarray(other.parameter)))
+
+    __hash__ = None
+
+
+def strategy(kind: str, parameter=None, eps: float = DEFAULT_EPS) -> Strategy:
+    """A validated Strategy: strategy('all'), strategy('n_best', 500), strategy('quantile', 0.5),
+    strategy('monte_carlo', 500)."""
+    if kind not in KINDS:
+        raise ValueError(f"strategy must be one of {KINDS}, got {kind!r}")
+    if kind == "all":
+        if parameter is not None:
+            raise ValueError(f"the 'all' strategy takes no parameter, got {parameter!r}")
+        return Strategy("all", np.float32(0.0))
+    if parameter is None:
+        raise ValueError(f"the {kind!r} strategy needs its parameter "
+                         f"({'p' if kind == 'quantile' else 'n'})")
+    if kind == "quantile":
+        return Strategy(kind, _probability_parameter("p", parameter, None))
+    eps = _checks.positive("eps", eps)
+    return Strategy(kind, _count_parameter("n", parameter, None), eps)
+
+
+def parse(text: str) -> Strategy:
+    """A Strategy from 'all', 'n_best:500', 'quantile:0.5' or 'monte_carlo:500' (command lines)."""
+    kind, _, value = str(text).partition(":")
+    kind = kind.strip()
+    if kind not in KINDS:
+        raise ValueError(f"strategy {text!r}: the kind must be one of {KINDS} "
+                         "(e.g. n_best:500, quantile:0.5, monte_carlo:500, all)")
+    if kind == "all":
+        if value:
+            raise ValueError(f"strategy {text!r}: 'all' takes no parameter")
+        return strategy("all")
+    if not value:
+        raise ValueError(f"strategy {text!r} needs its parameter, e.g. {kind}:"
+                         f"{'0.5' if kind == 'quantile' else '500'}")
+    try:
+        number = float(value) if kind == "quantile" else int(value)
+    except ValueError:
+        raise ValueError(f"strategy {text!r}: {value!r} is not "
+                         f"{'a number' if kind == 'quantile' else 'an integer'}") from None
+    return strategy(kind, number)
+
+
+# -- segments -------------------------------------------------------------------------------------
+
+class _Segments(NamedTuple):
+    """Row x map as one segment id per feature. ids: [R F] int32; count: R x G segments (static);
+    sizes: [R, G] int32 features of every segment; width: F (static)."""
+
+    ids: jax.Array
+    count: int
+    sizes: jax.Array
+    width: int
+
+
+def _segments(shape, groups, num_groups: int) -> _Segments:
+    rows, width = shape
+    row = jnp.arange(rows, dtype=jnp.int32)[:, None]
+    if groups is None:
+        ids = jnp.broadcast_to(row, shape).reshape(-1)
+        return _Segments(ids, rows, jnp.full((rows, 1), width, jnp.int32), width)
+    ids = (row * num_groups + groups).reshape(-1)
+    if groups.ndim == 1:
+        sizes = jax.ops.segment_sum(jnp.ones(width, jnp.int32), groups, num_groups)
+        sizes = jnp.broadcast_to(sizes, (rows, num_groups))
+    else:
+        sizes = jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, rows * num_groups)
+        sizes = sizes.reshape(rows, num_groups)
+    return _Segments(ids, rows * num_groups, sizes, width)
+
+
+def _per_feature(values: jax.Array, segments: _Segments) -> jax.Array:
+    """[R, G] (or [R G]) per-segment values -> [R F] per feature."""
+    return values.reshape(-1)[segments.ids]
+
+
+# -- the radix select ---------------------------------------------------------------------------
+
+def _keys(values: jax.Array) -> jax.Array:
+    """Unsigned keys [R F] ordered as `values` (NaN lowest, -0.0 equal to 0.0)."""
+    values = values.reshape(-1)
+    if jnp.issubdtype(values.dtype, jnp.bool_):
+        values = values.astype(jnp.int32)
+    if jnp.issubdtype(values.dtype, jnp.integer):
+        if jnp.issubdtype(values.dtype, jnp.unsignedinteger):
+            return values.astype(jnp.uint64 if values.dtype.itemsize == 8 else jnp.uint32)
+        wide = values.dtype.itemsize == 8
+        signed, unsigned = (jnp.int64, jnp.uint64) if wide else (jnp.int32, jnp.uint32)
+        sign = jnp.array(1 << (63 if wide else 31), unsigned)
+        return lax.bitcast_convert_type(values.astype(signed), unsigned) ^ sign
+    wide = values.dtype.itemsize == 8
+    floats, unsigned = (jnp.float64, jnp.uint64) if wide else (jnp.float32, jnp.uint32)
+    values = values.astype(floats)
+    values = jnp.where(values == 0, jnp.zeros((), floats), values)
+    bits = lax.bitcast_convert_type(values, unsigned)
+    top = jnp.array(1 << (63 if wide else 31), unsigned)
+    keys = jnp.where((bits & top) != 0, ~bits, bits | top)
+    return jnp.where(jnp.isnan(values), jnp.zeros((), unsigned), keys)
+
+
+def _digit_bits(elements: int, segments: int) -> int:
+    """Bits per radix digit (a divisor of 32): 8 where the histograms [segments, 256] stay about
+    the size of the data, else 4 (many tiny segments)."""
+    return 8 if segments * 256 <= 4 * max(elements, 1) else 4
+
+
+def _threshold(keys, segments: _Segments, active, want, key_bits: int | None = None):
+    """Per segment the want-th largest key among its `active` features (radix select, top digit
+    first, one pass of a loop per digit). Returns (threshold [S], remaining [S]: how many features
+    equal to the threshold are needed to make `want`, equal [S]: how many active features equal
+    it). want [R, G] must not exceed the active features of its segment; want 0 gives remaining 0.
+    key_bits: the keys are below 2**key_bits (default: all bits of their type)."""
+    total_bits = keys.dtype.itemsize * 8
+    digit = _digit_bits(keys.shape[0], segments.count)
+    key_bits = total_bits if key_bits is None else key_bits
+    passes = -(-key_bits // digit)
+    radix = 1 << digit
+    outside = segments.count * radix
+    ones = jnp.asarray(np.iinfo(keys.dtype).max, keys.dtype)
+
+    def one_digit(index, carry):
+        prefix, remaining, _ = carry
+        low = (passes - 1 - index) * digit
+        high = low + digit
+        # Only keys whose bits above this digit equal the prefix found so far take part.
+        settled = jnp.where(high >= total_bits, jnp.zeros((), keys.dtype),
+                            ones << jnp.minimum(high, total_bits - 1).astype(keys.dtype))
+        match = active & ((keys & settled) == (prefix[segments.ids] & settled))
+        digits = ((keys >> low.astype(keys.dtype)) & (radix - 1)).astype(jnp.int32)
+        bins = jnp.where(match, segments.ids * radix + digits, outside)
+        histogram = jnp.zeros(outside, jnp.int32).at[bins].add(1, mode="drop")
+        chosen, above, equal = _choose_digit(histogram.reshape(segments.count, radix),
+                                             remaining, digit)
+        prefix = prefix | (chosen.astype(keys.dtype) << low.astype(keys.dtype))
+        return prefix, remaining - above, equal
+
+    start = (jnp.zeros(segments.count, keys.dtype), want.reshape(-1).astype(jnp.int32),
+             jnp.zeros(segments.count, jnp.int32))
+    return lax.fori_loop(0, passes, one_digit, start)
+
+
+def _choose_digit(histogram, remaining, width: int):
+    """The largest digit d of every row of `histogram` [S, 2**width] with at least `remaining`
+    counts at digits >= d; returns (d, counts above d, counts at d). Two levels of sqrt(radix)
+    bins: a cumulative sum over all 2**width bins costs far more than the histogram itself."""
+    low = width // 2
+    blocks = histogram.reshape(len(histogram), 1 << (width - low), 1 << low)
+    block, block_above, _ = _choose_bin(blocks.sum(axis=2), remaining)
+    inside = jnp.take_along_axis(blocks, block[:, None, None], axis=1)[:, 0]
+    digit, digit_above, equal = _choose_bin(inside, remaining - block_above)
+    return (block << low) + digit, block_above + digit_above, equal
+
+
+def _choose_bin(counts, remaining):
+    at_least = jnp.cumsum(counts[:, ::-1], axis=1)[:, ::-1]
+    chosen = jnp.sum(at_least >= remaining[:, None], axis=1, dtype=jnp.int32) - 1
+    equal = jnp.take_along_axis(counts, chosen[:, None], axis=1)[:, 0]
+    above = jnp.take_along_axis(at_least, chosen[:, None], axis=1)[:, 0] - equal
+    return chosen, above, equal
+
+
+def _top(keys, segments: _Segments, want) -> jax.Array:
+    """[R F] bool: the `want` [R, G] largest keys of every segment, ties to the lower index."""
+    threshold, remaining, equal = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
+    threshold_f = _per_feature(threshold, segments)
+    tie = (keys == threshold_f) & (_per_feature(remaining, segments) > 0)
+
+    def lower_indices_first():
+        # Among the ties of a segment, the `remaining` smallest positions in the row.
+        position = jnp.arange(keys.shape[0], dtype=jnp.int32) % segments.width
+        index_bits = max(int(segments.width - 1).bit_length(), 1)
+        index_keys = (segments.width - 1 - position).astype(jnp.uint32)
+        cut, _, _ = _threshold(index_keys, segments, tie, remaining, index_bits)
+        return tie & (index_keys >= _per_feature(cut, segments))
+
+    partial = jnp.any((equal > remaining) & (remaining > 0))
+    return (keys > threshold_f) | lax.cond(partial, lower_indices_first, lambda: tie)
+
+
+# -- validation ---------------------------------------------------------------------------------
+
+def _concrete(value) -> bool:
+    return not isinstance(value, jax.core.Tracer)
+
+
+class _Batch(NamedTuple):
+    """Scores as rows [R, F'] for the kernels, with their groups [F'] or [R, F'] (None: one map per
+    row) and static num_groups. Concrete inputs are checked and padded to shape buckets (padding
+    features in a map of their own) so that calls of similar size share one compilation."""
+
+    scores: jax.Array
+    groups: jax.Array | None
+    num_groups: int
+    shape: tuple
+
+    @property
+    def leading(self) -> tuple:
+        return self.shape[:-1]
+
+    def restore(self, mask: jax.Array) -> jax.Array:
+        return mask[:, : self.shape[-1]].reshape(self.shape)
+
+    @classmethod
+    def of(cls, scores, groups, num_groups) -> "_Batch":
+        if num_groups is not None:
+            num_groups = _checks.count("num_groups", num_groups)
+        if not _concrete(scores) or not _concrete(groups):
+            return cls._traced(scores, groups, num_groups)
+        array = _checks.as_numeric("scores", scores)
+        if array.ndim == 0:
+            raise ValueError("scores must have at least 1 dimension (features last), got a scalar")
+        _check_not_nan(array)
+        shape = array.shape
+        width = shape[-1]
+        rows = array.reshape(-1, width)
+        padded = bucket(width)
+        if groups is None:
+            if num_groups not in (None, 1):
+                raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
+            group_array, count = np.zeros(width, np.int32), 1
+        else:
+            group_array, count = _checked_groups(groups, shape, num_groups)
+        if groups is None and padded == width:
+            return cls(jnp.asarray(rows), None, 1, shape)
+        # One more map for the padding features; the map count is bucketed too.
+        total = bucket(count + 1)
+        pad = padded - width
+        rows = np.pad(rows, ((0, 0), (0, pad)))
+        if group_array.ndim == 1:
+            group_array = np.pad(group_array, (0, pad), constant_values=total - 1)
+        else:
+            group_array = np.pad(group_array.reshape(-1, width), ((0, 0), (0, pad)),
+                                 constant_values=total - 1)
+        return cls(jnp.asarray(rows), jnp.asarray(group_array), total, shape)
+
+    @classmethod
+    def _traced(cls, scores, groups, num_groups) -> "_Batch":
+        scores = jnp.asarray(scores)
+        if scores.ndim == 0:
+            raise ValueError("scores must have at least 1 dimension (features last), got a scalar")
+        shape = tuple(scores.shape)
+        rows = scores.reshape(-1, shape[-1])
+        if groups is None:
+            if num_groups not in (None, 1):
+                raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
+            return cls(rows, None, 1, shape)
+        groups = jnp.asarray(groups)
+        if groups.shape != shape[-1:] and groups.shape != shape:
+            raise ValueError(f"groups must have shape {shape[-1:]} or {shape} (the scores), got "
+                             f"{tuple(groups.shape)}")
+        if groups.ndim > 1:
+            groups = groups.reshape(-1, shape[-1])
+        # Inside compiled code the largest id is unknown: every feature could be its own map.
+        count = shape[-1] if num_groups is None else num_groups
+        return cls(rows, groups.astype(jnp.int32), max(count, 1), shape)
+
+
+def _check_not_nan(array: np.ndarray) -> None:
+    if np.issubdtype(array.dtype, np.floating):
+        nan = np.isnan(array)
+        if nan.any():
+            flat = int(np.flatnonzero(nan)[0])
+            index = ", ".join(str(i) for i in np.unravel_index(flat, array.shape))
+            raise ValueError(f"scores[{index}] is NaN; a score must be a number (-inf is allowed: "
+                             "the lowest score)")
+
+
+def _checked_groups(groups, shape, num_groups) -> tuple[np.ndarray, int]:
+    """(groups as int32 [F] or of `shape`, the number of maps)."""
+    array = _checks.as_numeric("groups", groups)
+    if array.shape != shape[-1:] and array.shape != tuple(shape):
+        raise ValueError(f"groups must have shape {shape[-1:]} or {tuple(shape)} (the scores), got "
+                         f"{array.shape}")
+    if num_groups is None:
+        num_groups = int(array.max()) + 1 if array.size else 1
+    checked = _checks.as_indices("groups", array.reshape(-1), max(num_groups, 1))
+    return checked.reshape(array.shape), max(num_groups, 1)
+
+
+def _count_parameter(name: str, value, leading) -> jax.Array:
+    if _concrete(value):
+        array = np.asarray(value)
+        if array.dtype == np.bool_ or not (np.issubdtype(array.dtype, np.integer) or (
+                np.issubdtype(array.dtype, np.floating) and np.all(array == np.round(array)))):
+            raise TypeError(f"{name} must be an integer (or integers), got {value!r}")
+        if (array < 0).any():
+            flat = int(np.flatnonzero(array < 0)[0])
+            where = f"[{flat}]" if array.ndim else ""
+            raise ValueError(f"{name}{where} must be >= 0, got {array.reshape(-1)[flat].item()!r}")
+        array = np.minimum(array, np.iinfo(np.int32).max).astype(np.int32)
+        value = array
+    return _broadcast_parameter(name, jnp.asarray(value).astype(jnp.int32), leading)
+
+
+def _probability_parameter(name: str, value, leading) -> jax.Array:
+    if _concrete(value):
+        if isinstance(value, numbers.Real):
+            value = _checks.probability(name, value)
+        array = _checks.as_numeric(name, value).astype(np.float64)
+        bad = ~((array >= 0.0) & (array <= 1.0))
+        if bad.any():
+            flat = int(np.flatnonzero(bad)[0])
+            where = f"[{flat}]" if array.ndim else ""
+            raise ValueError(f"{name}{where} must be in [0, 1], got "
+                             f"{array.reshape(-1)[flat].item()!r}")
+        value = array.astype(np.float32)
+    return _broadcast_parameter(name, jnp.asarray(value).astype(jnp.float32), leading)
+
+
+def _broadcast_parameter(name: str, value: jax.Array, leading) -> jax.Array:
+    if leading is None:
+        return value
+    try:
+        return jnp.broadcast_to(value, leading)
+    except ValueError:
+        raise ValueError(f"{name} must be a scalar or of the leading shape {tuple(leading)} of "
+                         f"the scores, got shape {value.shape}") from None
+
+
+def _random_key(key):
+    if _concrete(key) and not isinstance(key, jax.Array):
+        raise TypeError(f"key must be a jax.random key (jax.random.key(seed)), got {key!r}")
+    return key

@@ -1,0 +1,163 @@
+"""Histogram voting and match labels against a plain re-statement of the BearNav rule."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import tempjax as tj
+
+H = tj.heading
+
+
+def reference_vote(dx, mask, bins=41, bin_width=20.0, tolerance=30.0, min_inliers=3):
+    """One map: the rule of DESIGN.md written out with Python floats (float32 inputs)."""
+    half = np.float32(bin_width) / np.float32(2)
+    histogram = [0] * bins
+    for value, valid in zip(dx, mask):
+        if valid:
+            index = math.floor(np.float32(value + half) / np.float32(bin_width)) + bins // 2
+            histogram[min(max(index, 0), bins - 1)] += 1
+    winner = histogram.index(max(histogram))
+    centre = (winner - bins // 2) * bin_width
+    inliers = [bool(valid) and abs(float(value) - centre) < tolerance
+               for value, valid in zip(dx, mask)]
+    chosen = [float(value) for value, inlier in zip(dx, inliers) if inlier]
+    shift = sum(chosen) / len(chosen) if len(chosen) >= max(min_inliers, 1) else 0.0
+    return histogram, winner, inliers, shift
+
+
+shift_values = st.one_of(
+    st.integers(-60, 60).map(lambda k: 10.0 * k),  # bin edges and centres
+    st.floats(-1500, 1500, width=32), st.floats(-12, 12, width=32))
+
+
+@st.composite
+def batches(draw):
+    rows = draw(st.integers(1, 5))
+    width = draw(st.integers(1, 24))
+    dx = np.array(draw(st.lists(shift_values, min_size=rows * width, max_size=rows * width)),
+                  np.float32).reshape(rows, width)
+    mask = np.array(draw(st.lists(st.booleans(), min_size=rows * width,
+                                  max_size=rows * width))).reshape(rows, width)
+    dx[~mask & (np.arange(width) % 2 == 0)] = np.nan  # anything may stand where masked out
+    return dx, mask
+
+
+vote_settings = st.sampled_from([
+    dict(), dict(bins=5, bin_width=7.0, tolerance=4.0, min_inliers=1),
+    dict(bins=1, bin_width=20.0, tolerance=30.0, min_inliers=0),
+    dict(bins=41, bin_width=20.0, tolerance=10.0, min_inliers=2)])
+
+
+@settings(max_examples=120, deadline=None)
+@given(batches(), vote_settings)
+def test_vote_equals_the_bearnav_rule(batch, options):
+    dx, mask = batch
+    vote = H.histogram_vote(dx, mask, **options)
+    for row in range(len(dx)):
+        histogram, winner, inliers, shift = reference_vote(dx[row], mask[row], **options)
+        np.testing.assert_array_equal(np.asarray(vote.histogram[row]), histogram)
+        assert int(vote.winner[row]) == winner
+        np.testing.assert_array_equal(np.asarray(vote.inliers[row]), inliers)
+        np.testing.assert_allclose(float(vote.shift[row]), shift, rtol=1e-5, atol=1e-4)
+
+
+def test_the_centre_bin_is_one_bin_wide():
+    dx = np.array([-10.0, -10.001, 9.999, 10.0, -15.0, 0.0, -29.0, 29.0, 1e6, -1e6], np.float32)
+    vote = H.histogram_vote(dx[None], np.ones((1, len(dx)), bool))
+    counts = np.asarray(vote.histogram[0])
+    # [-10, 10) is bin 20; C's truncation toward zero also put (-20, -10) there.
+    assert counts[20] == 3 and counts[19] == 3 and counts[21] == 2
+    assert counts[0] == 1 and counts[40] == 1
+
+
+def test_shift_needs_min_inliers():
+    dx = np.array([[3.0, 5.0, 400.0, 0.0], [3.0, 5.0, 7.0, 0.0]], np.float32)
+    mask = np.array([[True, True, True, False], [True, True, True, False]])
+    vote = H.histogram_vote(dx, mask)
+    np.testing.assert_allclose(np.asarray(vote.shift), [0.0, 5.0])
+    np.testing.assert_array_equal(np.asarray(vote.winner), [20, 20])
+    nothing = H.histogram_vote(np.zeros((1, 3), np.float32), np.zeros((1, 3), bool))
+    assert float(nothing.shift[0]) == 0.0 and not np.asarray(nothing.inliers).any()
+
+
+def test_grouped_layout_equals_one_map_per_row():
+    rng = np.random.default_rng(0)
+    groups = np.repeat(np.arange(4), [5, 0, 7, 3])
+    dx = rng.normal(0, 60, (2, len(groups))).astype(np.float32)
+    mask = rng.random((2, len(groups))) < 0.8
+    grouped = H.histogram_vote(dx, mask, groups=groups, num_groups=4)
+    assert grouped.shift.shape == (2, 4) and grouped.histogram.shape == (2, 4, 41)
+    for map_index in range(4):
+        members = groups == map_index
+        padded = np.zeros((2, 8), np.float32)
+        padded_mask = np.zeros((2, 8), bool)
+        padded[:, : members.sum()] = dx[:, members]
+        padded_mask[:, : members.sum()] = mask[:, members]
+        rows = H.histogram_vote(padded, padded_mask)
+        np.testing.assert_array_equal(np.asarray(grouped.histogram[:, map_index]),
+                                      np.asarray(rows.histogram))
+        np.testing.assert_array_equal(np.asarray(grouped.winner[:, map_index]),
+                                      np.asarray(rows.winner))
+        np.testing.assert_allclose(np.asarray(grouped.shift[:, map_index]),
+                                   np.asarray(rows.shift), rtol=1e-6)
+        np.testing.assert_array_equal(np.asarray(grouped.inliers[:, members]),
+                                      np.asarray(rows.inliers)[:, : members.sum()])
+
+
+def test_leading_axes_batch():
+    rng = np.random.default_rng(1)
+    dx = rng.normal(0, 50, (2, 3, 30)).astype(np.float32)
+    mask = rng.random((2, 3, 30)) < 0.7
+    vote = H.histogram_vote(dx, mask)
+    assert vote.shift.shape == (2, 3) and vote.inliers.shape == (2, 3, 30)
+    flat = H.histogram_vote(dx.reshape(6, 30), mask.reshape(6, 30))
+    np.testing.assert_array_equal(np.asarray(vote.histogram).reshape(6, 41),
+                                  np.asarray(flat.histogram))
+
+
+def test_labels_against_the_vote_and_against_a_known_shift():
+    dx = np.array([[0.0, 5.0, 100.0, -3.0, np.nan], [200.0, 210.0, 205.0, 0.0, 1.0]], np.float32)
+    mask = ~np.isnan(dx)
+    vote = H.histogram_vote(dx, mask)
+    np.testing.assert_array_equal(np.asarray(H.label_matches(dx, mask, vote=vote)),
+                                  [[1, 1, -1, 1, 0], [-1, -1, -1, 1, 1]])
+    truth = H.label_matches(dx, mask, expected=[0.0, 200.0])
+    np.testing.assert_array_equal(np.asarray(truth), [[1, 1, -1, 1, 0], [1, 1, 1, -1, -1]])
+    assert truth.dtype == jnp.int8
+    groups = np.array([0, 0, 1, 1, 1])
+    by_map = H.label_matches(dx, mask, expected=[[0.0, 100.0], [200.0, 0.0]], groups=groups)
+    np.testing.assert_array_equal(np.asarray(by_map), [[1, 1, 1, -1, 0], [1, 1, -1, 1, 1]])
+
+
+def test_compiled_use():
+    vote = jax.jit(lambda d, m: H.vote(d, m, H.Rows(), H.VoteSettings()))
+    dx = jnp.asarray(np.linspace(-50, 50, 20, dtype=np.float32))[None]
+    mask = jnp.ones((1, 20), bool)
+    np.testing.assert_array_equal(np.asarray(vote(dx, mask).histogram),
+                                  np.asarray(H.histogram_vote(dx, mask).histogram))
+    grouped = jax.jit(lambda d, m, g: H.histogram_vote(d, m, groups=g, num_groups=2))
+    result = grouped(dx[0], mask[0], jnp.asarray(np.arange(20) % 2, jnp.int32))
+    assert result.shift.shape == (2,)
+
+
+def test_bad_input_is_a_clear_error():
+    dx = np.array([[1.0, np.nan]], np.float32)
+    with pytest.raises(ValueError, match=r"dx\[0, 1\] = nan is not finite"):
+        H.histogram_vote(dx, np.array([[True, True]]))
+    with pytest.raises(ValueError, match="bins must be odd"):
+        H.histogram_vote(np.zeros((1, 2)), bins=40)
+    with pytest.raises(ValueError, match="bin_width must be > 0"):
+        H.histogram_vote(np.zeros((1, 2)), bin_width=0.0)
+    with pytest.raises(ValueError, match="mask must have shape"):
+        H.histogram_vote(np.zeros((1, 2)), np.ones((1, 3), bool))
+    with pytest.raises(ValueError, match=r"groups\[1\] = 4 is outside"):
+        H.histogram_vote(np.zeros(2), groups=[0, 4], num_groups=2)
+    with pytest.raises(ValueError, match="exactly one of"):
+        H.label_matches(np.zeros((1, 2)), np.ones((1, 2), bool))
+    with pytest.raises(ValueError, match="per-map shape"):
+        H.label_matches(np.zeros((2, 2)), np.ones((2, 2), bool), expected=[1.0, 2.0, 3.0])

@@ -1,0 +1,268 @@
+"""Selection strategies: per-map semantics against plain re-statements, Monte-Carlo statistics,
+batching, compilation, bad input."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import tempjax as tj
+from helpers import compiled_functions
+
+S = tj.strategies
+
+
+# -- plain re-statements --------------------------------------------------------------------
+
+def reference_n_best(scores, n, groups):
+    keep = np.zeros(len(scores), bool)
+    for group in np.unique(groups):
+        members = np.flatnonzero(groups == group)
+        ranked = sorted(members, key=lambda i: (-scores[i], i))
+        keep[ranked[:n]] = True
+    return keep
+
+
+def reference_quantile(scores, p, groups):
+    """score >= q with q the linear p-quantile in exact arithmetic (from -inf: -inf)."""
+    keep = np.zeros(len(scores), bool)
+    for group in np.unique(groups):
+        members = groups == group
+        ascending = sorted(scores[members])
+        position = p * (len(ascending) - 1)
+        low, high = math.floor(position), math.ceil(position)
+        if low == high or ascending[low] == -math.inf:
+            q = ascending[low]
+        else:
+            q = ascending[low] + (position - low) * (ascending[high] - ascending[low])
+        keep[members] = scores[members] >= q
+    return keep
+
+
+@st.composite
+def maps(draw, max_features=40, max_maps=6):
+    """(scores [F] float32 with many ties and some -inf, groups [F], num_groups >= max + 1)."""
+    size = draw(st.integers(1, max_features))
+    num_groups = draw(st.integers(1, max_maps))
+    groups = np.array(draw(st.lists(st.integers(0, num_groups - 1), min_size=size,
+                                    max_size=size)))
+    values = st.one_of(st.integers(-3, 3).map(float), st.floats(-1e3, 1e3, width=32),
+                       st.just(-math.inf), st.just(0.0), st.just(-0.0))
+    scores = np.array(draw(st.lists(values, min_size=size, max_size=size)), np.float32)
+    return scores, groups, num_groups + draw(st.integers(0, 2))
+
+
+@settings(max_examples=100, deadline=None)
+@given(maps(), st.integers(0, 12))
+def test_n_best_is_the_per_map_top_n_with_ties_to_the_lower_index(case, n):
+    scores, groups, num_groups = case
+    keep = np.asarray(S.n_best(scores, n, groups, num_groups))
+    np.testing.assert_array_equal(keep, reference_n_best(scores, n, groups))
+
+
+@settings(max_examples=100, deadline=None)
+@given(maps(), st.integers(0, 64))
+def test_quantile_keeps_the_scores_at_or_above_the_maps_p_quantile(case, sixty_fourths):
+    scores, groups, num_groups = case
+    p = sixty_fourths / 64  # exact in binary: no rounding question in p (s - 1)
+    keep = np.asarray(S.quantile(scores, p, groups, num_groups))
+    np.testing.assert_array_equal(keep, reference_quantile(scores, p, groups))
+    if np.isfinite(scores).all():
+        for group in np.unique(groups):
+            members = groups == group
+            threshold = np.quantile(scores[members].astype(np.float64), p)
+            np.testing.assert_array_equal(keep[members], scores[members] >= threshold)
+
+
+def test_quantile_uses_exact_arithmetic_for_decimal_p():
+    # 0.7 x 10 is 7.000000000000001 in float64: exactly, the 0.7-quantile of 0..10 is 7.
+    scores = np.arange(11, dtype=np.float32)
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.7)), scores >= 7)
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.75)), scores >= 7.5)
+
+
+def test_quantile_edges():
+    scores = np.array([3.0, 1.0, 2.0, 2.0, 5.0], np.float32)
+    assert np.asarray(S.quantile(scores, 0.0)).all()
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 1.0)), scores == 5.0)
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.5)), scores >= 2.0)
+    constant = np.full(6, 4.0, np.float32)
+    assert np.asarray(S.quantile(constant, 0.75)).all()  # ties are kept
+
+
+def test_n_best_on_tiny_empty_and_constant_maps():
+    groups = np.array([3, 0, 0, 3, 3, 3, 0])
+    constant = np.ones(7, np.float32)
+    # Map 0 has 3 features, map 3 has 4, maps 1, 2 and 4 are empty.
+    keep = np.asarray(S.n_best(constant, 2, groups, num_groups=5))
+    np.testing.assert_array_equal(keep, [True, True, True, True, False, False, False])
+    assert np.asarray(S.n_best(constant, 10, groups)).all()
+    assert not np.asarray(S.n_best(constant, 0, groups)).any()
+    minus_infinity = np.full(7, -np.inf, np.float32)
+    np.testing.assert_array_equal(np.asarray(S.n_best(minus_infinity, 1, groups)),
+                                  [True, True, False, False, False, False, False])
+    single = np.asarray(S.n_best(np.array([2.0], np.float32), 3))
+    np.testing.assert_array_equal(single, [True])
+
+
+def test_many_maps_and_features_against_the_reference():
+    rng = np.random.default_rng(0)
+    groups = rng.integers(0, 40, 3000)
+    continuous = rng.normal(size=3000).astype(np.float32)
+    tied = rng.integers(0, 5, 3000).astype(np.float32)
+    for scores in (continuous, tied, -tied):
+        for n in (1, 17, 60):
+            np.testing.assert_array_equal(np.asarray(S.n_best(scores, n, groups)),
+                                          reference_n_best(scores, n, groups))
+    # One feature per map: the histograms shrink to few bins per digit.
+    own = np.arange(300)
+    assert np.asarray(S.n_best(continuous[:300], 1, own)).all()
+    np.testing.assert_array_equal(np.asarray(S.quantile(continuous[:300], 0.5, own)),
+                                  np.ones(300, bool))
+
+
+def test_integer_and_boolean_scores():
+    scores = np.array([5, -7, 5, 2**31 - 1, -2**31, 0])
+    groups = np.array([0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(S.n_best(scores, 2, groups)),
+                                  reference_n_best(scores, 2, groups))
+    flags = np.array([False, True, False, True])
+    np.testing.assert_array_equal(np.asarray(S.n_best(flags, 1)), [False, True, False, False])
+
+
+def test_batches_are_independent_with_a_parameter_per_batch():
+    rng = np.random.default_rng(1)
+    scores = rng.integers(0, 4, (3, 2, 30)).astype(np.float32)
+    groups = rng.integers(0, 4, 30)
+    n = np.array([[0, 3], [5, 1], [2, 30]])
+    keep = np.asarray(S.n_best(scores, n, groups))
+    for index in np.ndindex(3, 2):
+        np.testing.assert_array_equal(keep[index],
+                                      reference_n_best(scores[index], n[index], groups))
+    per_row_groups = rng.integers(0, 3, (3, 2, 30))
+    keep = np.asarray(S.quantile(scores, 0.5, per_row_groups))
+    for index in np.ndindex(3, 2):
+        np.testing.assert_array_equal(keep[index], reference_quantile(
+            scores[index], 0.5, per_row_groups[index]))
+    assert np.asarray(S.all(scores, groups)).all()
+
+
+# -- Monte-Carlo ----------------------------------------------------------------------------------
+
+def test_monte_carlo_draws_exactly_n_distinct_features_per_map_deterministically():
+    rng = np.random.default_rng(2)
+    scores = rng.normal(size=200).astype(np.float32)
+    groups = rng.integers(0, 7, 200)
+    sizes = np.bincount(groups, minlength=7)
+    for seed in range(5):
+        key = jax.random.key(seed)
+        keep = np.asarray(S.monte_carlo(scores, 20, key, groups))
+        np.testing.assert_array_equal(np.bincount(groups[keep], minlength=7),
+                                      np.minimum(sizes, 20))
+        np.testing.assert_array_equal(keep, np.asarray(S.monte_carlo(scores, 20, key, groups)))
+    first = np.asarray(S.monte_carlo(scores, 20, jax.random.key(0), groups))
+    second = np.asarray(S.monte_carlo(scores, 20, jax.random.key(1), groups))
+    assert (first != second).any()
+    assert np.asarray(S.monte_carlo(scores, 500, jax.random.key(0), groups)).all()
+    assert not np.asarray(S.monte_carlo(scores, 0, jax.random.key(0), groups)).any()
+
+
+def test_monte_carlo_single_draws_follow_the_roulette_wheel():
+    """n = 1: feature i of a map is drawn with probability (s_i - min + eps) / sum over the map."""
+    scores = np.array([1.0, 2.0, 3.0, 6.0, 0.0, 0.0, 5.0, -np.inf, 4.0], np.float32)
+    groups = np.array([0, 0, 0, 0, 1, 1, 1, 1, 2])
+    keys = jax.random.split(jax.random.key(42), 20_000)
+    draws = jax.jit(jax.vmap(lambda key: S.monte_carlo(scores, 1, key, groups, 3)))(keys)
+    frequency = np.asarray(draws).mean(axis=0)
+    eps = S.DEFAULT_EPS
+    weights = np.array([eps, 1 + eps, 2 + eps, 5 + eps, eps, eps, 5 + eps, 0.0, eps])
+    expected = weights / np.bincount(groups, weights=weights)[groups]
+    np.testing.assert_allclose(frequency, expected, atol=0.015)
+    np.testing.assert_array_equal(np.asarray(draws).sum(axis=1), 3)  # one per map, every key
+
+
+def test_monte_carlo_takes_minus_infinity_only_when_nothing_else_is_left():
+    scores = np.array([-np.inf, 1.0, -np.inf, 2.0], np.float32)
+    keep = np.asarray(S.monte_carlo(scores, 2, jax.random.key(3)))
+    np.testing.assert_array_equal(keep, [False, True, False, True])
+    keep = np.asarray(S.monte_carlo(scores, 3, jax.random.key(3)))
+    assert keep[[1, 3]].all() and keep.sum() == 3
+
+
+# -- compiled use, Strategy values, bad input ---------------------------------------------------
+
+def test_jit_with_traced_parameters_compiles_once():
+    rng = np.random.default_rng(4)
+    scores = jnp.asarray(rng.normal(size=64).astype(np.float32))
+    groups = jnp.asarray(rng.integers(0, 5, 64), jnp.int32)
+    select = jax.jit(lambda s, n, g: S.n_best(s, n, g, num_groups=5))
+    select(scores, 3, groups)
+    with compiled_functions() as compiled:
+        for n in (1, 4, 9):
+            np.testing.assert_array_equal(np.asarray(select(scores, n, groups)),
+                                          reference_n_best(np.asarray(scores), n,
+                                                           np.asarray(groups)))
+    assert compiled == []
+    # Traced groups without num_groups: every feature may be its own map; still exact.
+    loose = jax.jit(lambda s, g: S.quantile(s, 0.5, g))
+    np.testing.assert_array_equal(np.asarray(loose(scores, groups)), reference_quantile(
+        np.asarray(scores), 0.5, np.asarray(groups)))
+
+
+def test_strategy_values_share_one_compilation_per_kind():
+    scores = jnp.asarray(np.random.default_rng(5).normal(size=50).astype(np.float32))
+    groups = jnp.asarray(np.arange(50) % 4, jnp.int32)
+    run = jax.jit(lambda strategy, s: strategy.select(s, groups, 4, jax.random.key(0)))
+    run(S.strategy("n_best", 2), scores)
+    with compiled_functions() as compiled:
+        for n in (3, 7):
+            keep = np.asarray(run(S.strategy("n_best", n), scores))
+            np.testing.assert_array_equal(np.bincount(np.asarray(groups)[keep], minlength=4),
+                                          [n] * 4)
+    assert compiled == []
+    assert S.parse("n_best:500") == S.strategy("n_best", 500)
+    assert S.parse("quantile:0.25").label == "quantile(p=0.25)"
+    assert S.parse("monte_carlo:7").label == "monte_carlo(n=7)"
+    assert S.parse("all").select(scores).all()
+    with pytest.raises(ValueError, match="random key"):
+        S.strategy("monte_carlo", 3).select(scores)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("best:3", "must be one of"), ("n_best", "needs its parameter"), ("n_best:x", "not an integer"),
+    ("quantile:1.5", r"in \[0, 1\]"), ("n_best:-2", ">= 0"), ("all:3", "no parameter")])
+def test_bad_strategy_specs(text, message):
+    with pytest.raises(ValueError, match=message):
+        S.parse(text)
+
+
+def test_bad_input_is_a_clear_error():
+    scores = np.array([0.5, np.nan, 1.0], np.float32)
+    with pytest.raises(ValueError, match=r"scores\[1\] is NaN"):
+        S.n_best(scores, 1)
+    with pytest.raises(ValueError, match=r"scores\[0, 1\] is NaN"):
+        S.quantile(scores[None], 0.5)
+    good = np.array([0.5, 0.2, 1.0], np.float32)
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        S.n_best(good, -1)
+    with pytest.raises(ValueError, match=r"n\[1\] must be >= 0"):
+        S.n_best(np.stack([good, good]), [1, -3])
+    with pytest.raises(TypeError, match="n must be an integer"):
+        S.n_best(good, 1.5)
+    with pytest.raises(ValueError, match=r"p must be in \[0, 1\]"):
+        S.quantile(good, 1.01)
+    with pytest.raises(ValueError, match=r"p must be in \[0, 1\]"):
+        S.quantile(good, -0.1)
+    with pytest.raises(ValueError, match=r"groups\[2\] = 5 is outside \[0, 3\)"):
+        S.n_best(good, 1, [0, 1, 5], num_groups=3)
+    with pytest.raises(ValueError, match=r"groups\[0\] = -1"):
+        S.n_best(good, 1, [-1, 0, 0])
+    with pytest.raises(ValueError, match="groups must have shape"):
+        S.n_best(good, 1, [0, 1])
+    with pytest.raises(TypeError, match="key must be a jax.random key"):
+        S.monte_carlo(good, 1, 0)
+    with pytest.raises(ValueError, match="leading shape"):
+        S.n_best(np.stack([good, good]), [1, 2, 3])
