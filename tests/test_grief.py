@@ -106,3 +106,17 @@ def test_stromovka_ground_truth_sign(data, tmp_path):
     assert offset == dataset.angles[0, 5] - dataset.angles[0, 0] == -64
     agreeing = np.abs(found.dx[found.matched] + offset) < 15
     assert agreeing.sum() > 30 and agreeing.mean() > 0.5
+
+
+def test_subset(tmp_path):
+    shifts = grief_folder(tmp_path, num_places=3, num_sessions=4, height=40, width=60)
+    dataset = load_grief(tmp_path)
+    part = dataset.subset(places=[3, 1], sessions=[2, 4])
+    np.testing.assert_array_equal(part.places, [3, 1])
+    np.testing.assert_array_equal(part.sessions, [2, 4])
+    np.testing.assert_array_equal(part.session_times, [60 * DAY, 120 * DAY])
+    assert part.images[0, 1].name == "0403.png"
+    np.testing.assert_array_equal(part.angles, shifts[[2, 0]][:, [1, 3]])
+    np.testing.assert_array_equal(part.offsets[0, 0, 1], shifts[2, 3] - shifts[2, 1])
+    with pytest.raises(ValueError, match="place 7 is not in"):
+        dataset.subset(places=[7])

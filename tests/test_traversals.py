@@ -69,15 +69,21 @@ def test_history_in_the_map_layout(recorded):
         traversals.history(states[:, :2])
 
 
-def test_per_map_layout(recorded):
+def test_vote_labels(recorded):
     _, traversals, _ = recorded
-    per_map = traversals.per_map(traversals.dx)
-    sizes = traversals.map_sizes
-    assert per_map.shape == (3, 2, sizes.max())
-    valid = traversals.valid()
-    np.testing.assert_array_equal(valid.sum(axis=1), sizes)
-    np.testing.assert_array_equal(per_map[:, valid], traversals.dx)
-    np.testing.assert_array_equal(per_map[1, 1, : sizes[1]], traversals.dx[1, sizes[0]:])
+    states = traversals.vote_labels()
+    assert states.shape == (traversals.num_features, 3)
+    np.testing.assert_array_equal(states == 0, ~traversals.matched.T)
+    # The synthetic views are mostly correct matches, so the vote finds the true shift and its
+    # inliers are the ground truth's correct matches.
+    truth = traversals.truth_labels()
+    assert np.mean(states[truth != 0] == truth[truth != 0]) > 0.97
+    # Inliers of one map agree with each other within twice the vote's tolerance.
+    for map_index in range(traversals.num_maps):
+        chosen = traversals.feature_map == map_index
+        for step in range(3):
+            inliers = traversals.dx[step, chosen][states[chosen, step] == 1]
+            assert np.ptp(inliers) < 60
 
 
 def test_select_sessions(recorded):

@@ -51,6 +51,28 @@ class GriefDataset(NamedTuple):
     def num_sessions(self) -> int:
         return len(self.sessions)
 
+    def subset(self, places=None, sessions=None) -> "GriefDataset":
+        """Only the given place and session numbers (None: all), e.g. for a quick run."""
+        rows = self._indices("place", self.places, places)
+        columns = self._indices("session", self.sessions, sessions)
+        return self._replace(
+            images=self.images[np.ix_(rows, columns)], places=self.places[rows],
+            sessions=self.sessions[columns], session_times=self.session_times[columns],
+            angles=None if self.angles is None else self.angles[np.ix_(rows, columns)],
+            offsets=None if self.offsets is None else self.offsets[np.ix_(rows, columns, columns)])
+
+    def _indices(self, what: str, numbers: np.ndarray, wanted) -> np.ndarray:
+        if wanted is None:
+            return np.arange(len(numbers))
+        indices = []
+        for number in wanted:
+            found = np.flatnonzero(numbers == number)
+            if not len(found):
+                raise ValueError(f"{what} {number} is not in {self.root} ({what}s "
+                                 f"{_span(numbers)})")
+            indices.append(int(found[0]))
+        return np.array(indices, int)
+
     def session_index(self, session: int) -> int:
         """Column of session number `session` (as in the file names)."""
         found = np.flatnonzero(self.sessions == session)

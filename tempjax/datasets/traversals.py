@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .. import _checks
+from .. import heading
 from ..history import History
 from ..vision import FeatureSettings, detect_all, match_pairs
 from .grief import GriefDataset
@@ -60,19 +60,6 @@ class Traversals(NamedTuple):
         starts = np.concatenate([[0], np.cumsum(self.map_sizes)[:-1]])
         return np.arange(self.num_features) - starts[self.feature_map]
 
-    def per_map(self, values, fill=0) -> np.ndarray:
-        """[..., F] per-feature values as [..., M, K] per local map (K = the largest map)."""
-        values = np.asarray(values)
-        _checks.check_same("values.shape[-1]", values.shape[-1], "num_features", self.num_features)
-        width = int(self.map_sizes.max(initial=0))
-        out = np.full(values.shape[:-1] + (self.num_maps, width), fill, values.dtype)
-        out[..., self.feature_map, self.slots()] = values
-        return out
-
-    def valid(self) -> np.ndarray:
-        """[M, K] bool: which slots of `per_map` hold a feature."""
-        return self.per_map(np.ones(self.num_features, bool), fill=False)
-
     def select(self, sessions) -> "Traversals":
         """Only the traversals of the given session numbers (in their recorded order)."""
         sessions = np.asarray(sessions)
@@ -90,10 +77,18 @@ class Traversals(NamedTuple):
         -1 for another match, 0 where unmatched."""
         if self.expected is None:
             raise ValueError("these traversals have no ground truth (no ground_truth/angles.txt)")
-        tolerance = _checks.positive("tolerance", tolerance)
-        expected = self.expected[self.feature_map].T  # [T, F]
-        correct = np.abs(self.dx - expected) < tolerance
-        return np.where(self.matched, np.where(correct, 1, -1), 0).astype(np.int8).T
+        states = heading.label_matches(self.dx, self.matched, expected=self.expected.T,
+                                       tolerance=tolerance, groups=self.feature_map,
+                                       num_groups=self.num_maps)
+        return np.asarray(states).T
+
+    def vote_labels(self, **vote_settings) -> np.ndarray:
+        """[F, T] int8 states against each traversal's own heading vote (what a robot without
+        ground truth knows): +1 for the vote's inliers, -1 for the other matches, 0 unmatched.
+        vote_settings: those of `tempjax.heading.histogram_vote`."""
+        vote = heading.histogram_vote(self.dx, self.matched, groups=self.feature_map,
+                                      num_groups=self.num_maps, **vote_settings)
+        return np.asarray(heading.label_matches(self.dx, self.matched, vote=vote)).T
 
     def history(self, states) -> History:
         """A map-layout History: one local map per place, one step per traversal.
