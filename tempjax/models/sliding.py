@@ -1,6 +1,7 @@
 """Sliding (exponentially weighted) average of the observed states."""
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -40,19 +41,23 @@ def sliding_average(tau: float = 43200.0) -> TemporalModel:
         # Weights are computed per row of `times` (a map, or a feature in the event layout) relative
         # to that row's latest observation, then rescaled per feature: the map layout forms no
         # [F, T] float array.
-        row_latest = jnp.max(jnp.where(obs.mask, obs.times, -jnp.inf), axis=1)
-        row_weights = jnp.where(obs.mask, jnp.exp((obs.times - row_latest[:, None]) / tau), 0.0)
-        row_total = jnp.sum(row_weights, axis=1)
         if obs.group is None:
-            weighted = jnp.sum(row_weights * obs.states, axis=1)
+            latest, total, weighted = _event_sums(obs.times, obs.mask, obs.states, tau)
         else:
-            weighted = _weighted_by_group(row_weights, obs.group, obs.states)
-            row_latest, row_total = row_latest[obs.group], row_total[obs.group]
-        latest = jnp.maximum(stats.latest, row_latest)
-        scale = _decay(latest, row_latest, tau)
-        old = _decay(latest, stats.latest, tau)
-        return SlidingStats(latest, old * stats.weighted_states + scale * weighted,
-                            old * stats.weights + scale * row_total)
+            latest, weights, total = _row_weights(obs.times, obs.mask, tau)
+            weighted = _weighted_by_group(weights, obs.group, obs.states)
+            latest, total = latest[obs.group], total[obs.group]
+        # One exponential per feature: the older of the stored and the new sums decays to the
+        # later latest observation. -inf (nothing observed) on one side decays to 0; on both, the
+        # gap is NaN and the sums stay 0.
+        gap = stats.latest - latest
+        decay = jnp.where(jnp.isnan(gap), 0.0, jnp.exp(-jnp.abs(gap) / tau))
+        stored_is_later = gap > 0
+        old = jnp.where(stored_is_later, 1.0, decay)
+        scale = jnp.where(stored_is_later, decay, 1.0)
+        return SlidingStats(jnp.maximum(stats.latest, latest),
+                            old * stats.weighted_states + scale * weighted,
+                            old * stats.weights + scale * total)
 
     def predict(stats: SlidingStats, offsets: jax.Array) -> jax.Array:
         positive = stats.weights > 0
@@ -63,36 +68,69 @@ def sliding_average(tau: float = 43200.0) -> TemporalModel:
     return make_model("sliding_average", {"tau": tau}, Kernel(init, update, predict))
 
 
+def _row_weights(times: jax.Array, mask: jax.Array, tau: float):
+    """Per row: latest valid time [R] (-inf: none), weights exp((t - latest) / tau) [R, T] (0 where
+    not valid) and their sum [R]."""
+    latest = jnp.max(jnp.where(mask, times, -jnp.inf), axis=1)
+    weights = jnp.where(mask, jnp.exp((times - latest[:, None]) / tau), 0.0)
+    return latest, weights, _row_sum(weights)
+
+
 def _weighted_by_group(row_weights: jax.Array, group: jax.Array, states: jax.Array) -> jax.Array:
-    """sum_t row_weights[group[f], t] * states[f, t] for every feature f: [F] float32.
+    """sum_t row_weights[group[f], t] * states[f, t] for every feature f: [F] float32."""
+    return lax.platform_dependent(row_weights, group, states, cpu=_weighted_in_blocks,
+                                  default=_weighted_gathered)
 
-    Gathered whole, `row_weights[group]` is an [F, T] float array (4 bytes per state), and fused
-    into the reduction XLA:CPU evaluates the gather element by element; its float reductions along
-    a row are also one serial chain of additions. So blocks of features are done one at a time:
-    gather the block's weight rows, multiply by the states (vectorised), and reduce each row with
-    a matrix-vector product, all in cache.
-    """
-    features, steps = states.shape
-    block = min(features, _BLOCK)
-    whole = features - features % block
-    ones = jnp.ones(steps, jnp.float32)
 
-    def one_block(block_states_and_group):
-        block_states, block_group = block_states_and_group
+def _weighted_gathered(row_weights, group, states):
+    # A GPU fuses the gather into the reduction.
+    return jnp.sum(row_weights[group] * states, axis=1)
+
+
+def _weighted_in_blocks(row_weights, group, states):
+    """`_weighted_gathered` for XLA:CPU, which evaluates a gather fused into a reduction element by
+    element (and whole, `row_weights[group]` is an [F, T] float array, 4 bytes per state). A block
+    of features at a time: gather its weight rows, multiply by the states, reduce, all in cache."""
+    def block(block_group, block_states):
         weights = lax.optimization_barrier(row_weights[block_group])
-        return jnp.dot(weights * block_states, ones, precision=lax.Precision.HIGHEST)
+        return _row_sum(weights * block_states)
 
-    weighted = lax.map(one_block, (states[:whole].reshape(-1, block, steps),
-                                   group[:whole].reshape(-1, block))).reshape(-1)
-    if whole < features:
-        weighted = jnp.concatenate([weighted, one_block((states[whole:], group[whole:]))])
-    return weighted
+    return _in_blocks(block, group, states)
 
 
-_BLOCK = 2048  # features per gathered block: 1 MB of float32 weights at 128 steps
+def _event_sums(times, mask, states, tau: float):
+    """Event layout (a row per feature): (latest [F], sum of weights [F], weighted states [F])."""
+    rows = functools.partial(_event_rows, tau=tau)
+    # On a CPU a block of features at a time, so that no [F, T] float array is formed.
+    return lax.platform_dependent(times, mask, states, default=rows,
+                                  cpu=lambda *arrays: _in_blocks(rows, *arrays))
 
 
-def _decay(latest: jax.Array, earlier: jax.Array, tau: float) -> jax.Array:
-    """exp(-(latest - earlier) / tau), 0 where `earlier` is -inf (nothing observed)."""
-    finite = jnp.isfinite(earlier)
-    return jnp.where(finite, jnp.exp((jnp.where(finite, earlier, latest) - latest) / tau), 0.0)
+def _event_rows(times, mask, states, tau: float):
+    latest, weights, total = _row_weights(times, mask, tau)
+    return latest, total, _row_sum(weights * states)
+
+
+def _row_sum(values: jax.Array) -> jax.Array:
+    """Sum over the last axis as a matrix-vector product: XLA:CPU reduces a float row in one serial
+    chain of additions, several times slower than the product."""
+    ones = jnp.ones(values.shape[-1], values.dtype)
+    return jnp.dot(values, ones, precision=lax.Precision.HIGHEST)
+
+
+def _in_blocks(function, *arrays):
+    """`function(*arrays)` evaluated on blocks of `_BLOCK` rows one after the other (the outputs are
+    per row); the blocks stay in cache."""
+    rows = len(arrays[0])
+    block = max(min(rows, _BLOCK), 1)
+    whole = rows - rows % block
+    outputs = lax.map(lambda blocks: function(*blocks),
+                      tuple(a[:whole].reshape(-1, block, *a.shape[1:]) for a in arrays))
+    outputs = jax.tree_util.tree_map(lambda o: o.reshape(-1, *o.shape[2:]), outputs)
+    if whole < rows:
+        rest = function(*(a[whole:] for a in arrays))
+        outputs = jax.tree_util.tree_map(lambda o, r: jnp.concatenate([o, r]), outputs, rest)
+    return outputs
+
+
+_BLOCK = 2048  # rows per block: 1 MB of float32 weights at 128 steps
