@@ -28,4 +28,14 @@ MODELS = [
           bad_params=({"P_M": 1.5}, {"P_F": -0.1}, {"P_M": [0.1, 2.0]}, {"lambda_l": 1e-3},
                       {"lambda_l": 0.0}, {"lambda_u": -1.0}, {"lambda_l": float("nan")},
                       {"lambda_l": [1e-7, 1e-6], "lambda_u": [1e-4]})),
+    # atol: the contract's histories have fractional times up to 14 days from their origins, where
+    # float32 offsets are 0.06 s apart; through a 2-hour period that moves a prediction by ~2e-5
+    # when visits are rebased onto another origin. Integer-second times are exact (test_fremen.py).
+    Entry("fremen", lambda **kw: tj.models.fremen(**{"order": 2, **kw}),
+          bad_params=({"order": -1}, {"periods": [86400.0, 0.0]}, {"periods": [86400.0, -3600.0]},
+                      {"periods": [3600.0, float("nan")]}, {"periods": [3600.0, 3600.0]},
+                      {"periods": []}, {"max_period": 3600}, {"order": 85},
+                      {"clip": (0.9, 0.1)}, {"clip": (-0.1, 0.9)}, {"clip": (0.1, 1.5)},
+                      {"clip": (0.1, float("nan"))}),
+          atol=5e-5),
 ]

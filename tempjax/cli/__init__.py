@@ -9,7 +9,7 @@ import importlib
 import sys
 
 # Module names under tempjax.cli, in the order `tempjax --help` lists them.
-COMMANDS = ["demo", "simulate", "bench"]
+COMMANDS = ["demo", "simulate", "predict", "bench"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,125 @@
+"""tempjax predict: fit a temporal model on a history and score every feature at given times."""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .._time import parse_time
+
+_PREFIX = "param_"
+
+
+def register(commands) -> None:
+    from ..models import registry
+
+    parser = commands.add_parser(
+        "predict", help="score every feature of a history at given times",
+        description="Fit a temporal model on HISTORY (a History .npz written by History.save, or "
+                    "a BearNav history .txt) and write the score of every feature at every --at "
+                    "time.",
+        epilog="example: tempjax predict history.npz --model fremen --order 2 "
+               "--at 2024-05-01T08:00 --at 1714600000 --out scores.csv")
+    parser.add_argument("history", metavar="HISTORY", help="history file (.npz or .txt)")
+    parser.add_argument("--model", default="fremen", choices=registry.names(),
+                        help="temporal model (default: fremen)")
+    parser.add_argument("--at", action="append", required=True, metavar="TIME",
+                        help="prediction time: unix seconds or an ISO 8601 date (UTC unless it "
+                             "says otherwise); repeat for several times")
+    parser.add_argument("--out", metavar="FILE",
+                        help="scores.npz (scores [F, Q], times, ids) or scores.csv "
+                             "(default: CSV on standard output)")
+    options = parser.add_argument_group(
+        "model parameters", "each applies to the models named; values are numbers, "
+                            "comma-separated lists, or 'none'")
+    for name, users in _parameter_users(registry).items():
+        defaults = ", ".join(f"{model}: {default!r}" for model, default in users)
+        options.add_argument(f"--{name.replace('_', '-')}", dest=_PREFIX + name,
+                             default=argparse.SUPPRESS, metavar="VALUE",
+                             help=f"default {defaults}")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import tempjax as tj
+    from ..models import registry
+
+    params = {key[len(_PREFIX):]: _value(key[len(_PREFIX):], text)
+              for key, text in vars(args).items() if key.startswith(_PREFIX)}
+    accepted = registry.parameters(args.model)
+    for name in params:
+        if name not in accepted:
+            options = ", ".join("--" + p.replace("_", "-") for p in accepted) or "none"
+            raise ValueError(f"--{name.replace('_', '-')} is not a parameter of model "
+                             f"{args.model!r} (its parameters: {options})")
+    model = registry.build(args.model, **params)
+    history = _read(Path(args.history))
+    times = np.array([parse_time(text) for text in args.at], np.float64)
+    scores = np.asarray(model.predict(tj.fit(model, history), times))
+    if args.out is None:
+        _write_csv(sys.stdout, scores, args.at, history.ids)
+    else:
+        _write(Path(args.out), scores, times, args.at, history.ids, model)
+    target = args.out or "standard output"
+    print(f"scored {scores.shape[0]} features at {len(times)} time(s) with {args.model} "
+          f"-> {target}", file=sys.stderr)
+    return 0
+
+
+def _parameter_users(registry) -> dict:
+    users: dict[str, list] = {}
+    for model in registry.names():
+        for name, default in registry.parameters(model).items():
+            users.setdefault(name, []).append((model, default))
+    return users
+
+
+def _value(name: str, text: str):
+    """A number, a tuple of numbers (comma-separated) or None ('none')."""
+    if text.strip().lower() == "none":
+        return None
+    parts = [part.strip() for part in text.split(",")]
+    try:
+        values = [int(part) if part.lstrip("+-").isdigit() else float(part) for part in parts]
+    except ValueError:
+        raise ValueError(f"--{name.replace('_', '-')} {text!r}: expected a number, "
+                         "comma-separated numbers or 'none'") from None
+    return values[0] if len(values) == 1 and "," not in text else tuple(values)
+
+
+def _read(path: Path):
+    import tempjax as tj
+
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.suffix == ".npz":
+        return tj.History.load(path)
+    if path.suffix == ".txt":
+        return tj.read_history(path)
+    raise ValueError(f"{path}: HISTORY must be a .npz (History.save) or a BearNav .txt file")
+
+
+def _write(path: Path, scores, times, labels, ids, model) -> None:
+    if path.suffix == ".npz":
+        arrays = dict(scores=scores, times=times, model=np.array(model.name),
+                      params=np.array(json.dumps(model.params, default=list)))
+        if ids is not None:
+            arrays["ids"] = ids
+        np.savez(path, **arrays)
+    elif path.suffix == ".csv":
+        with open(path, "w", newline="") as file:
+            _write_csv(file, scores, labels, ids)
+    else:
+        raise ValueError(f"--out {path}: the file must end in .npz or .csv")
+
+
+def _write_csv(file, scores, labels, ids) -> None:
+    writer = csv.writer(file)
+    writer.writerow(["feature", "id"] + [f"score@{label}" for label in labels])
+    names = ids if ids is not None else [""] * len(scores)
+    writer.writerows([index, name, *(f"{value:.6g}" for value in row)]
+                     for index, (name, row) in enumerate(zip(names, scores)))

@@ -1,0 +1,585 @@
+"""FreMEn, the frequency map enhancement model (Krajnik et al., IEEE T-RO 2017).
+
+Signal x_i = [s_i == +1]. With n observations, p0 = sum x / n and, for every candidate period
+P_k (w_k = 2 pi / P_k), c_k = (1/n) sum (x_i - p0) e^{j w_k t_i}. The `order` periods of largest
+|c_k| are kept (ties: the longer period) and p(t) = p0 + sum 2 |c_k| cos(w_k t - arg c_k), clipped.
+
+The state holds sufficient statistics, so any split of the observations into updates gives the
+batch result: n, sum x, and per period sum x e^{jwt} and sum e^{jwt}, with times relative to the
+state's exact integer reference. Phases are reduced modulo each period before any float32
+trigonometry (tempjax._phase), so epoch clocks lose nothing.
+
+Kernels: a tile is a set of feature rows that share one row of times. Map layout: up to 256
+features of one local map, whose phasors [K, T] are computed once and enter a [features, T] x
+[T, 2K] product; the per-map sums e^{jwt} are computed once per map, and a feature never matched
+needs no tile row at all. Event layout: a single feature, one phasor per observation and period.
+Batches of tiles run inside one compiled loop, so no [F, T, K] array ever exists, and the
+memory-lean `fremen_fit_predict` / `fremen_components(model, history)` keep only the selected
+components of every tile, never the [F, K] statistics.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .. import _checks
+from .._phase import PeriodTable, period_table, reduced_angle, take, unit_phasor
+from .._time import bucket
+from ..history import History, Observations
+from .base import (Kernel, ModelState, TemporalModel, _pad_queries, _slice_scores,
+                   device_observations, make_model, prediction_offsets)
+from .counting import tally
+
+SHORTEST_DEFAULT_PERIOD = 7200
+# Times per block of the spectral sums, tile rows per batch, features per map tile, features per
+# block of the per-feature stages: a batch's phasors and products stay within the L2 cache (tuned
+# on the CPU; the GPU is not sensitive to them).
+_TIME_BLOCK = 256
+_BATCH_ROWS = 1024
+_MAX_TILE_FEATURES = 256
+_FEATURE_BLOCK = 2048
+
+
+class FremenStats(NamedTuple):
+    """Sufficient statistics; times relative to the state's reference.
+
+    count: [F] int32 valid observations. positives: [F] int32 observations with state +1.
+    signal: [F, 2, K] float32, sum x_i (cos, sin)(w_k t_i). balance: [F, 2, K] float32,
+    sum (cos, sin)(w_k t_i). Periods are in the model's candidate order (longest first).
+    """
+
+    count: jax.Array
+    positives: jax.Array
+    signal: jax.Array
+    balance: jax.Array
+
+
+class FremenComponents(NamedTuple):
+    """Fitted FreMEn components per feature (numpy), for plots and reports.
+
+    mean: [F] p0 (0.5 for a feature never observed). periods: [F, J] seconds.
+    amplitudes: [F, J] |c|.
+    phases: [F, J] radians on the user's clock (the clock of the history's times), so that
+    p(t) = mean + sum_j 2 amplitudes_j cos(2 pi t / periods_j - phases_j) before clipping.
+    J is the model's order (components sorted by amplitude) or, for `fremen_spectrum`, every
+    candidate period (in candidate order).
+    """
+
+    mean: np.ndarray
+    periods: np.ndarray
+    amplitudes: np.ndarray
+    phases: np.ndarray
+
+
+class OrderErrors(NamedTuple):
+    """errors: [F, order + 1] mean error of the predictions of orders 0..order at the observations
+    (NaN for a feature without any). best_order: [F] the order FreMEn's evaluate picks: the lowest
+    one that no higher order beats by more than 0.001."""
+
+    errors: np.ndarray
+    best_order: np.ndarray
+
+
+class _Fitted(NamedTuple):
+    """Kept components on the device: mean [F], index [F, J] into the candidate periods,
+    coefficients [F, 2, J] (real, imaginary parts of c on the state's clock)."""
+
+    mean: jax.Array
+    index: jax.Array
+    coefficients: jax.Array
+
+
+def default_periods(max_period: int) -> np.ndarray:
+    """FreMEn's candidates: max_period // k for k = 1 .. max_period // 7200 (integer division)."""
+    harmonics = np.arange(1, max_period // SHORTEST_DEFAULT_PERIOD + 1)
+    return (max_period // harmonics).astype(np.float64)
+
+
+def fremen(order: int = 2, max_period: int = 604800, periods=None,
+           clip=(0.01, 0.99)) -> TemporalModel:
+    """The FreMEn model.
+
+    order: number of periodic components kept (0: the mean only). max_period: seconds; the candidate
+    periods are max_period // k, k = 1 .. max_period // 7200 (84 for a week). periods: explicit
+    candidate periods in seconds instead (then max_period is not used). clip: (low, high) bounds of
+    the predicted probability, or None for the raw estimate.
+    """
+    order = _checks.count("order", order)
+    max_period = _checks.count("max_period", max_period)
+    if periods is None:
+        if max_period < SHORTEST_DEFAULT_PERIOD:
+            raise ValueError(f"max_period must be >= {SHORTEST_DEFAULT_PERIOD} s, so that there is "
+                             f"a candidate period (max_period // k for k = 1 .. max_period // "
+                             f"{SHORTEST_DEFAULT_PERIOD}), got {max_period}")
+        candidates = default_periods(max_period)
+    else:
+        candidates = _candidate_periods(periods)
+    if order > len(candidates):
+        raise ValueError(f"order = {order} is more than the {len(candidates)} candidate periods")
+    clip = _clip(clip)
+    engine = _engine(order, tuple(candidates.tolist()), clip)
+    params = {"order": order, "max_period": max_period, "periods": engine.periods, "clip": clip}
+    return make_model("fremen", params, engine.kernel)
+
+
+def fremen_components(model: TemporalModel, fitted) -> FremenComponents:
+    """The kept components of every feature: from a state of `model`, or fitted straight from a
+    History without forming the [F, K] statistics (memory: the history plus O(F x order))."""
+    engine = _model_engine(model)
+    if isinstance(fitted, History):
+        obs = device_observations(fitted, bucket(fitted.num_features), fitted.origin)
+        kept = engine.fit_compiled(obs)
+        return engine.describe(kept, fitted.origin, fitted.num_features)
+    _check_state(fitted)
+    return engine.describe(engine.components_compiled(fitted.stats), fitted.reference,
+                           fitted.num_features)
+
+
+def fremen_spectrum(model: TemporalModel, state: ModelState) -> FremenComponents:
+    """Every candidate period's component of every feature ([F, K] arrays, candidate order)."""
+    engine = _model_engine(model)
+    _check_state(state)
+    return engine.describe(engine.spectrum_compiled(state.stats), state.reference,
+                           state.num_features)
+
+
+def fremen_fit_predict(model: TemporalModel, history: History, times) -> jax.Array:
+    """`model.predict(tj.fit(model, history), times)` without forming the [F, K] statistics.
+
+    For large routes: the device holds the history, O(F x order) components and the scores.
+    """
+    engine = _model_engine(model)
+    if not isinstance(history, History):
+        raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
+    offsets, scalar = prediction_offsets(times, history.origin)
+    obs = device_observations(history, bucket(history.num_features), history.origin)
+    scores = engine.fit_predict_compiled(obs, jnp.asarray(_pad_queries(offsets)))
+    return _slice_scores(scores, history.num_features, len(offsets), scalar)
+
+
+def fremen_order_errors(model: TemporalModel, history: History, evaluate_on: History | None = None,
+                        metric: str = "absolute") -> OrderErrors:
+    """Error of orders 0 .. model's order, fitted on `history`, at the observations of `evaluate_on`
+    (default: `history` itself, the training error of FreMEn's evaluate).
+
+    metric: "absolute" (mean |x - p|, FreMEn's evaluate) or "squared" (mean (x - p)^2, the Brier
+    score). p is the model's clipped prediction (build the model with clip=None for the raw
+    estimate that FreMEn's evaluate uses).
+    """
+    engine = _model_engine(model)
+    if metric not in ("absolute", "squared"):
+        raise ValueError(f"metric must be 'absolute' or 'squared', got {metric!r}")
+    state = model.update(model.init(history.num_features), history)
+    target = history if evaluate_on is None else evaluate_on
+    if not isinstance(target, History):
+        raise TypeError(f"evaluate_on must be a tempjax History, got {type(target).__name__}")
+    _checks.check_same("evaluate_on.num_features", target.num_features,
+                       "history.num_features", history.num_features)
+    obs = device_observations(target, bucket(history.num_features), state.reference)
+    errors = np.asarray(engine.order_errors_compiled(state.stats, obs, metric == "squared"),
+                        np.float64)[: history.num_features]
+    return OrderErrors(errors, _best_order(errors))
+
+
+# -- the engine: compiled functions of one (order, periods, clip) ---------------------------------
+
+
+class _Engine:
+    def __init__(self, order: int, periods: tuple, clip):
+        self.order = order
+        self.periods = periods
+        self.clip = clip
+        self.table = period_table(np.asarray(periods))
+        self.kernel = Kernel(self.init, self.update, self.predict)
+        self.components_compiled = jax.jit(self.components)
+        self.spectrum_compiled = jax.jit(self.spectrum)
+        self.fit_compiled = jax.jit(self.fit)
+        self.fit_predict_compiled = jax.jit(self.fit_predict)
+        self.order_errors_compiled = jax.jit(self.order_errors, static_argnums=2)
+
+    @property
+    def num_periods(self) -> int:
+        return len(self.periods)
+
+    # Kernel ------------------------------------------------------------------------------------
+
+    def init(self, num_features: int) -> FremenStats:
+        counts = jnp.zeros(num_features, jnp.int32)
+        sums = jnp.zeros((num_features, 2, self.num_periods), jnp.float32)
+        return FremenStats(counts, counts, sums, sums)
+
+    def update(self, stats: FremenStats, obs: Observations) -> FremenStats:
+        count, positives = _counts(obs)
+        if obs.group is None:
+            signal, balance = _tile_spectra(
+                obs, self.table,
+                lambda members, signal, balance: (signal, jnp.broadcast_to(balance[:, None],
+                                                                           signal.shape)))
+        else:
+            # A feature never matched adds nothing to its signal sums: it needs no tile row.
+            map_balance = _map_balance(obs, self.table)
+            signal = _tile_spectra(obs, self.table, lambda members, signal, balance: signal,
+                                   positives > 0, map_balance)
+            balance = map_balance[obs.group]
+        return FremenStats(stats.count + count, stats.positives + positives,
+                           stats.signal + signal, stats.balance + balance)
+
+    def predict(self, stats: FremenStats, offsets: jax.Array) -> jax.Array:
+        return self.evaluate(self.components(stats), offsets)
+
+    # Stages --------------------------------------------------------------------------------------
+
+    def components(self, stats: FremenStats) -> _Fitted:
+        return _blocks(lambda s: _select(*s, self.order), stats)
+
+    def spectrum(self, stats: FremenStats) -> _Fitted:
+        def everything(s):
+            index = jnp.broadcast_to(jnp.arange(self.num_periods, dtype=jnp.int32),
+                                     s.count.shape + (self.num_periods,))
+            return _select(*s, 0)._replace(index=index, coefficients=_coefficients(*s))
+        return _blocks(everything, stats)
+
+    def evaluate(self, fitted: _Fitted, offsets: jax.Array) -> jax.Array:
+        cos, sin = unit_phasor(reduced_angle(offsets[:, None], self.table))  # [Q, K]
+        cos, sin = cos.T, sin.T
+
+        def block(f):
+            # One row gather per kept component: cheaper than a [B, J, Q] gather.
+            scores = jnp.broadcast_to(f.mean[:, None], f.mean.shape + offsets.shape)
+            for j in range(f.index.shape[1]):
+                scores = scores + 2.0 * (f.coefficients[:, 0, j, None] * cos[f.index[:, j]]
+                                         + f.coefficients[:, 1, j, None] * sin[f.index[:, j]])
+            return self._clip(scores)
+        return _blocks(block, fitted)
+
+    def fit(self, obs: Observations) -> _Fitted:
+        count, positives = _counts(obs)
+        # A constant signal has c = 0 at every period: its components need no spectral sums.
+        varying = (positives > 0) & (positives < count)
+
+        def kept(members, signal, balance):
+            return _select(_gather(count, members), _gather(positives, members), signal,
+                           balance[:, None], self.order)
+
+        map_balance = None if obs.group is None else _map_balance(obs, self.table)
+        fitted = _tile_spectra(obs, self.table, kept, varying, map_balance)
+        longest = jnp.arange(self.order, dtype=jnp.int32)  # where every |c| ties at 0
+        return _Fitted(_mean(count, positives),
+                       jnp.where(varying[:, None], fitted.index, longest), fitted.coefficients)
+
+    def fit_predict(self, obs: Observations, offsets: jax.Array) -> jax.Array:
+        return self.evaluate(self.fit(obs), offsets)
+
+    def order_errors(self, stats: FremenStats, obs: Observations, squared: bool) -> jax.Array:
+        fitted = self.components(stats)
+        rows = (jnp.arange(obs.states.shape[0], dtype=jnp.int32) if obs.group is None
+                else obs.group)
+
+        def block(args):
+            f, states, row = args
+            times, valid = obs.times[row][..., None], obs.mask[row]            # [B, T, 1]
+            angle = reduced_angle(times, take(self.table, f.index[:, None, :]))  # [B, T, J]
+            cos, sin = unit_phasor(angle)
+            waves = 2.0 * (cos * f.coefficients[:, None, 0] + sin * f.coefficients[:, None, 1])
+            cumulative = jnp.concatenate([jnp.zeros_like(times), jnp.cumsum(waves, axis=-1)],
+                                         axis=-1)                                # [B, T, J + 1]
+            deviation = (states == 1)[..., None] - self._clip(f.mean[:, None, None] + cumulative)
+            deviation = deviation ** 2 if squared else jnp.abs(deviation)
+            total = jnp.sum(jnp.where(valid[..., None], deviation, 0.0), axis=1)
+            n = jnp.sum(valid, axis=1)[:, None]
+            return jnp.where(n > 0, total / jnp.maximum(n, 1), jnp.nan)
+        return _blocks(block, (fitted, obs.states, rows))
+
+    # Host side -----------------------------------------------------------------------------------
+
+    def describe(self, fitted: _Fitted, reference: int | None, num_features: int):
+        index = np.asarray(fitted.index)[:num_features]
+        coefficients = np.asarray(fitted.coefficients, np.float64)[:num_features]
+        periods = np.asarray(self.periods)[index]
+        # arg c on the user's clock = arg c on the state's clock + w * reference, with the
+        # reference reduced modulo each period in float64 (exact for integer periods).
+        turn = np.fmod(float(reference or 0), periods) / periods
+        phases = np.arctan2(coefficients[:, 1], coefficients[:, 0]) + 2.0 * np.pi * turn
+        phases = np.angle(np.exp(1j * phases))
+        amplitudes = np.hypot(coefficients[:, 0], coefficients[:, 1])
+        return FremenComponents(np.asarray(fitted.mean, np.float64)[:num_features], periods,
+                                amplitudes, phases)
+
+    def _clip(self, probability):
+        return probability if self.clip is None else jnp.clip(probability, *self.clip)
+
+
+@functools.lru_cache(maxsize=None)
+def _engine(order: int, periods: tuple, clip) -> _Engine:
+    # One engine (and so one set of compiled functions) per distinct configuration.
+    return _Engine(order, periods, clip)
+
+
+def _model_engine(model) -> _Engine:
+    if not isinstance(model, TemporalModel) or model.name != "fremen":
+        raise TypeError(f"model must be a tempjax FreMEn model (tj.models.fremen(...)), got "
+                        f"{getattr(model, 'name', type(model).__name__)!r}")
+    params = model.params
+    return _engine(params["order"], params["periods"], params["clip"])
+
+
+# -- array stages ------------------------------------------------------------------------------
+
+
+def _counts(obs: Observations):
+    """[F] int32 valid observations and observations with state +1 (no [F, T] int32 temporary)."""
+    valid = jnp.sum(obs.mask, axis=1, dtype=jnp.int32)
+    nonzero, mismatched = tally(obs.states)
+    return valid if obs.group is None else valid[obs.group], nonzero - mismatched
+
+
+def _mean(count, positives):
+    """p0 = positives / count; 0.5 (no information) without observations."""
+    n = jnp.maximum(count, 1).astype(jnp.float32)
+    return jnp.where(count > 0, positives.astype(jnp.float32) / n, 0.5)
+
+
+def _coefficients(count, positives, signal, balance):
+    """c [..., 2, K] = (sum x e^{jwt} - p0 sum e^{jwt}) / n; exactly 0 for a constant signal."""
+    n = jnp.maximum(count, 1).astype(jnp.float32)[..., None, None]
+    mean = positives.astype(jnp.float32)[..., None, None] / n
+    constant = ((positives == 0) | (positives == count))[..., None, None]
+    return jnp.where(constant, 0.0, (signal - mean * balance) / n)
+
+
+def _select(count, positives, signal, balance, order: int) -> _Fitted:
+    """The `order` components of largest |c|; lax.top_k puts the lower index, i.e. the longer
+    period, first among equal amplitudes."""
+    coefficients = _coefficients(count, positives, signal, balance)
+    mean = _mean(count, positives)
+    if order == 0:
+        index = jnp.zeros(count.shape + (0,), jnp.int32)
+    else:
+        amplitude = jnp.sqrt(coefficients[..., 0, :] ** 2 + coefficients[..., 1, :] ** 2)
+        index = lax.top_k(amplitude, order)[1]
+    kept = jnp.take_along_axis(coefficients, index[..., None, :], axis=-1)
+    return _Fitted(mean, index, kept)
+
+
+def _blocks(function, tree):
+    """`function` (of arrays with a leading feature axis) on `tree`, a block of features at a time,
+    so that no stage holds more than a block's temporaries."""
+    features = jax.tree_util.tree_leaves(tree)[0].shape[0]
+    block = min(features, _FEATURE_BLOCK)
+    blocks = -(-features // block)
+
+    def split(leaf):  # explicit shapes: leaves may be empty ([F, 0] at order 0)
+        leaf = jnp.pad(leaf, [(0, blocks * block - features)] + [(0, 0)] * (leaf.ndim - 1))
+        return leaf.reshape((blocks, block) + leaf.shape[1:])
+
+    def join(leaf):
+        return leaf.reshape((blocks * block,) + leaf.shape[2:])[:features]
+
+    return jax.tree_util.tree_map(join, lax.map(function, jax.tree_util.tree_map(split, tree)))
+
+
+def _gather(values, index):
+    return jnp.take(values, index, axis=0, mode="fill", fill_value=0)
+
+
+class _Tiles(NamedTuple):
+    """members: [batches, N, C] feature rows of every tile (num_features where there is none).
+    rows: [batches, N] the row of obs.times / obs.mask that each tile's features share.
+    used: how many batches hold any feature (the others come last). slot: [F] the position of every
+    feature among the flattened [batches * N * C] tile rows (past the end for a feature in no
+    tile), or None when the tile rows are the features in order."""
+
+    members: jax.Array
+    rows: jax.Array
+    used: jax.Array | int
+    slot: jax.Array | None
+
+
+def _tiles(obs: Observations, active) -> _Tiles:
+    """Tiles of the features where `active` [F] is True (None: all)."""
+    features, steps = obs.states.shape
+    if obs.group is None:
+        per_batch = max(1, min(features, _BATCH_ROWS // 4 // min(steps, _TIME_BLOCK)))
+        batches = -(-features // per_batch)
+        rows = jnp.arange(batches * per_batch, dtype=jnp.int32)
+        if active is None:
+            return _Tiles(rows.reshape(batches, per_batch, 1), rows.reshape(batches, per_batch),
+                          batches, None)
+        order = jnp.argsort(~active, stable=True).astype(jnp.int32)     # active features first
+        count = jnp.sum(active, dtype=jnp.int32)
+        members = jnp.where(rows < count, jnp.pad(order, (0, len(rows) - features)), features)
+        slot = jnp.zeros(features, jnp.int32).at[order].set(jnp.arange(features, dtype=jnp.int32))
+        slot = jnp.where(active, slot, len(rows))
+        return _Tiles(members.reshape(batches, per_batch, 1), members.reshape(batches, per_batch),
+                      -(-count // per_batch), slot)
+    maps = obs.mask.shape[0]
+    # Features per tile: about the mean number per map, so tiles are mostly full.
+    width = 1 << max(0, min((features // maps).bit_length() - 1,
+                            _MAX_TILE_FEATURES.bit_length() - 1))
+    tiles = -(-features // width) + maps  # at least the number of tiles needed
+    per_batch = max(1, min(tiles, _BATCH_ROWS // width,
+                           _BATCH_ROWS * _TIME_BLOCK // (width * steps)))
+    tiles = -(-tiles // per_batch) * per_batch
+    # Inactive features get the key `maps`, past every map: they sort last and fill no tile.
+    key = obs.group if active is None else jnp.where(active, obs.group, maps)
+    sizes = jnp.zeros(maps + 1, jnp.int32).at[key].add(1)
+    tiles_of_map = ((sizes + width - 1) // width).at[maps].set(0)
+    first_tile = jnp.cumsum(tiles_of_map) - tiles_of_map
+    first_feature = jnp.cumsum(sizes) - sizes
+    order = jnp.argsort(key, stable=True).astype(jnp.int32)
+    sorted_key = key[order]
+    rank = jnp.arange(features, dtype=jnp.int32) - first_feature[sorted_key]
+    sorted_tile = first_tile[sorted_key] + rank // width
+    sorted_slot = jnp.where(sorted_key < maps, sorted_tile * width + rank % width, tiles * width)
+    members = jnp.full(tiles * width, features, jnp.int32).at[sorted_slot].set(order, mode="drop")
+    rows = jnp.zeros(tiles, jnp.int32).at[sorted_tile].set(sorted_key, mode="drop")
+    slot = jnp.zeros(features, jnp.int32).at[order].set(sorted_slot)
+    return _Tiles(members.reshape(-1, per_batch, width), rows.reshape(-1, per_batch),
+                  -(-jnp.sum(tiles_of_map) // per_batch), slot)
+
+
+def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
+                  map_balance=None):
+    """function(members [N, C], signal [N, C, 2, K], balance [N, 2, K]) -> pytree of [N, C, ...],
+    for the active features grouped into tiles, a batch of tiles at a time in one compiled loop
+    (batches without features are skipped). Returns the pytree as [F, ...] arrays in feature order,
+    zero for inactive features.
+
+    signal is sum x e^{jwt} of each feature; balance is sum e^{jwt} of the tile's times: from the
+    tile's mask row in the event layout, `map_balance` [G, 2, K] of the tile's map in the map
+    layout.
+    """
+    tiles = _tiles(obs, active)
+
+    def compute(i):
+        members, rows = tiles.members[i], tiles.rows[i]
+        signal = (_gather(obs.states, members) == 1).astype(jnp.float32)   # [N, C, T]
+        times = jnp.take(obs.times, rows, axis=0, mode="clip")             # [N, T]
+        if obs.group is None:
+            valid = jnp.take(obs.mask, rows, axis=0, mode="clip")[:, None, :]
+            sums = _spectral_sums(jnp.concatenate([signal, valid.astype(jnp.float32)], axis=1),
+                                  times, table)
+            return function(members, sums[:, :-1], sums[:, -1])
+        return function(members, _spectral_sums(signal, times, table), map_balance[rows])
+
+    shapes = jax.eval_shape(compute, 0)
+
+    def batch(i):
+        return lax.cond(i < tiles.used, compute,
+                        lambda _: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                                         shapes), i)
+
+    stacked = lax.map(batch, jnp.arange(tiles.members.shape[0]))
+    features = obs.states.shape[0]
+
+    def in_feature_order(a):
+        a = a.reshape((-1,) + a.shape[3:])
+        return a[:features] if tiles.slot is None else _gather(a, tiles.slot)
+
+    return jax.tree_util.tree_map(in_feature_order, stacked)
+
+
+def _map_balance(obs: Observations, table: PeriodTable):
+    """sum e^{jwt} over the valid visits of every map: [G, 2, K]."""
+    maps, steps = obs.mask.shape
+    per_batch = max(1, min(maps, _BATCH_ROWS * _TIME_BLOCK // (8 * steps)))
+    batches = -(-maps // per_batch)
+    padding = batches * per_batch - maps
+    valid = jnp.pad(obs.mask, ((0, padding), (0, 0))).astype(jnp.float32)
+    times = jnp.pad(obs.times, ((0, padding), (0, 0)))
+
+    def batch(i):
+        rows = lax.dynamic_slice_in_dim(valid, i * per_batch, per_batch)[:, None, :]
+        return _spectral_sums(rows, lax.dynamic_slice_in_dim(times, i * per_batch, per_batch),
+                              table)[:, 0]
+
+    sums = lax.map(batch, jnp.arange(batches))
+    return sums.reshape((batches * per_batch,) + sums.shape[2:])[:maps]
+
+
+def _spectral_sums(weights, times, table: PeriodTable):
+    """sum_t weights[n, r, t] (cos, sin)(w_k times[n, t]) -> [N, R, 2, K], a block of times at a
+    time (weights are 0 wherever a time is not valid)."""
+    steps = times.shape[-1]
+    block = min(steps, _TIME_BLOCK)
+    blocks = -(-steps // block)
+    padding = blocks * block - steps
+    if padding:
+        weights = jnp.pad(weights, ((0, 0), (0, 0), (0, padding)))
+        times = jnp.pad(times, ((0, 0), (0, padding)))
+
+    column = PeriodTable(*(np.asarray(field)[:, None] for field in table))
+
+    def sums(w, t):
+        # Times along the minor axis (a multiple of the vector width), periods along the other.
+        cos, sin = unit_phasor(reduced_angle(t[:, None, :], column))   # [N, K, block]
+        phasors = jnp.concatenate([cos, sin], axis=1)
+        # HIGHEST: float32 products everywhere (GPUs would otherwise round the inputs to TF32).
+        return jnp.einsum("nrt,njt->nrj", w, phasors, precision=lax.Precision.HIGHEST)
+
+    if blocks == 1:
+        total = sums(weights, times)
+    else:
+        w = jnp.moveaxis(weights.reshape(weights.shape[:2] + (blocks, block)), 2, 0)
+        t = jnp.moveaxis(times.reshape(times.shape[0], blocks, block), 1, 0)
+        total = lax.fori_loop(0, blocks, lambda b, acc: acc + sums(w[b], t[b]),
+                              jnp.zeros(weights.shape[:2] + (2 * len(table.whole),), jnp.float32))
+    return total.reshape(total.shape[:2] + (2, -1))
+
+
+# -- host-side checks ----------------------------------------------------------------------------
+
+
+def _candidate_periods(periods) -> np.ndarray:
+    """Explicit periods as float64, longest first (so that ties go to the longer one)."""
+    array = _checks.as_numeric("periods", periods)
+    if array.ndim != 1 or len(array) == 0:
+        raise ValueError(f"periods must be a non-empty 1-D list of seconds, got shape "
+                         f"{array.shape}")
+    array = array.astype(np.float64)
+    _checks.check_finite("periods", array)
+    bad = np.flatnonzero(array <= 0)
+    if len(bad):
+        raise ValueError(f"periods[{bad[0]}] = {float(array[bad[0]])!r} is not > 0")
+    values, counts = np.unique(array, return_counts=True)
+    if (counts > 1).any():
+        repeated = float(values[counts > 1][0])
+        where = np.flatnonzero(array == repeated)
+        raise ValueError(f"periods[{where[1]}] = {repeated!r} repeats periods[{where[0]}]")
+    return np.sort(array)[::-1].copy()
+
+
+def _clip(clip):
+    if clip is None:
+        return None
+    try:
+        low, high = clip
+    except (TypeError, ValueError):
+        raise TypeError(f"clip must be a pair (low, high) or None, got {clip!r}") from None
+    low, high = _checks.probability("clip[0]", low), _checks.probability("clip[1]", high)
+    if not low < high:
+        raise ValueError(f"clip must have clip[0] < clip[1], got {clip!r}")
+    return (low, high)
+
+
+def _check_state(state) -> None:
+    if not isinstance(state, ModelState):
+        raise TypeError(f"state must be a ModelState of a FreMEn model, got {type(state).__name__}")
+
+
+def _best_order(errors: np.ndarray) -> np.ndarray:
+    """FreMEn's choice: walking up the orders, move to one only if it lowers the error by more
+    than 0.001."""
+    best = np.zeros(len(errors), np.int64)
+    lowest = np.full(len(errors), math.inf)
+    for order in range(errors.shape[1]):
+        better = errors[:, order] < lowest - 0.001
+        best = np.where(better, order, best)
+        lowest = np.where(better, errors[:, order], lowest)
+    return best
