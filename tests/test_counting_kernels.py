@@ -11,7 +11,7 @@ from tempjax.models.counting import tally
 STATES = np.array([-1, 0, 1], np.int8)
 
 
-@pytest.mark.parametrize("steps", [1, 7, 8, 16, 17, 32, 48, 128, 144, 256, 1000, 1 << 15])
+@pytest.mark.parametrize("steps", [1, 7, 8, 15, 16, 17, 32, 48, 128, 144, 256, 1000, 1 << 15])
 def test_tally_counts_nonzero_and_negative_states(steps):
     rng = np.random.default_rng(steps)
     states = rng.choice(STATES, size=(6, steps))
@@ -28,9 +28,9 @@ def test_tally_counts_nonzero_and_negative_states(steps):
 def test_weighted_sums_by_group(monkeypatch, features, block, order, path):
     """Both implementations (CPU: blocks; elsewhere: the fused gather) for any number of features
     (whole blocks and a remainder) and any map order."""
-    monkeypatch.setattr(sliding, "_BLOCK", block)
-    rng = np.random.default_rng(features)
     maps, steps = 4, 24
+    monkeypatch.setattr(sliding, "_BLOCK_VALUES", block * steps)
+    rng = np.random.default_rng(features)
     row_weights = rng.random((maps, steps)).astype(np.float32)
     group = np.sort(rng.integers(0, maps, features)).astype(np.int32)
     if order == "shuffled":
@@ -43,7 +43,7 @@ def test_weighted_sums_by_group(monkeypatch, features, block, order, path):
 
 @pytest.mark.parametrize("features", [0, 5, 37])
 def test_event_sums_in_blocks_equal_the_whole(monkeypatch, features):
-    monkeypatch.setattr(sliding, "_BLOCK", 8)
+    monkeypatch.setattr(sliding, "_BLOCK_VALUES", 8 * 12)
     rng = np.random.default_rng(features)
     times = np.sort(rng.uniform(0, 1e5, (features, 12)), axis=1).astype(np.float32)
     mask = rng.random((features, 12)) < 0.7

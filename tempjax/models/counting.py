@@ -37,10 +37,14 @@ def tally(states: jax.Array) -> tuple[jax.Array, jax.Array]:
     slower than it reads the array. Instead the bytes 0x01 (+1) and 0xFF (-1), masked with 0x11,
     become a nibble pair (low: observed and nonzero, high: -1); groups of up to 8 rows of 16 bytes
     are summed in uint8 (at most 8 per nibble, so no carry), and only the 16 times smaller result
-    is widened and summed, both counts packed in one int32 while they fit in 16 bits.
+    is widened and summed, both counts packed in one int32 while they fit in 16 bits. Rows of at
+    most 15 states (one or a few visits) are summed in uint8 directly.
     """
     features, steps = states.shape
     codes = lax.bitcast_convert_type(states, jnp.uint8) & jnp.uint8(0x11)
+    if steps < 16:
+        packed = jnp.sum(codes, axis=1, dtype=jnp.uint8).astype(jnp.int32)
+        return packed & 15, packed >> 4
     if steps % _LANES == 0 and steps > _LANES:
         rows = steps // _LANES
         group = max(d for d in range(1, _GROUP + 1) if rows % d == 0)

@@ -6,6 +6,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .. import _checks
@@ -119,10 +120,12 @@ def _row_sum(values: jax.Array) -> jax.Array:
 
 
 def _in_blocks(function, *arrays):
-    """`function(*arrays)` evaluated on blocks of `_BLOCK` rows one after the other (the outputs are
-    per row); the blocks stay in cache."""
+    """`function(*arrays)` evaluated on blocks of rows one after the other (the outputs are per
+    row), each block holding about `_BLOCK_VALUES` values of the widest array, so that it stays in
+    cache."""
     rows = len(arrays[0])
-    block = max(min(rows, _BLOCK), 1)
+    width = max(int(np.prod(a.shape[1:])) for a in arrays)
+    block = max(min(rows, _BLOCK_VALUES // max(width, 1)), 1)
     whole = rows - rows % block
     outputs = lax.map(lambda blocks: function(*blocks),
                       tuple(a[:whole].reshape(-1, block, *a.shape[1:]) for a in arrays))
@@ -133,4 +136,4 @@ def _in_blocks(function, *arrays):
     return outputs
 
 
-_BLOCK = 2048  # rows per block: 1 MB of float32 weights at 128 steps
+_BLOCK_VALUES = 1 << 18  # per block: 1 MB of float32 weights (2048 features at 128 steps)
