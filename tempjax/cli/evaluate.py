@@ -1,0 +1,103 @@
+"""tempjax evaluate: the seasonal experiment on a GRIEF-layout data set, written as a report."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..datasets.grief import DAY, load_grief
+from ..evaluation import grid, report, seasonal
+from ..vision import DETECTORS, FeatureCache, FeatureSettings
+
+
+def register(commands) -> None:
+    parser = commands.add_parser(
+        "evaluate", help="evaluate every model x strategy on seasonal images",
+        description="Match every session of a GRIEF-layout data set (images/SSLL.png, "
+                    "ground_truth/angles.txt) against one map session, fit every temporal model on "
+                    "the training sessions, and for each test session predict, select features, "
+                    "vote the heading with the selected features only and compare it with the "
+                    "ground truth. Writes results.csv, domination.csv, pairwise.csv, cases.csv, "
+                    "results.md and PNG figures to OUT (all or nothing).")
+    parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with images/ and "
+                        "ground_truth/")
+    parser.add_argument("--out", required=True, metavar="OUT",
+                        help="folder to write the report to (created; an earlier report there is "
+                             "replaced)")
+    parser.add_argument("--detector", choices=DETECTORS, default="orb",
+                        help="feature detector and descriptor (default: orb)")
+    parser.add_argument("--features", type=int, default=2000, metavar="N",
+                        help="features per image, at most (default: 2000)")
+    parser.add_argument("--upper", type=float, default=None, metavar="FRACTION",
+                        help="use only the upper FRACTION of every image (BearNav: 0.5; default: "
+                             "the whole image)")
+    parser.add_argument("--map-session", type=int, default=None, metavar="S",
+                        help="the session whose images are the map (default: the first)")
+    parser.add_argument("--train", default=None, metavar="A-B",
+                        help="training sessions, e.g. 2-6 (default: the earlier half of the "
+                             "other sessions)")
+    parser.add_argument("--test", default=None, metavar="C-D",
+                        help="test sessions, e.g. 7-12 (default: the sessions after training)")
+    parser.add_argument("--labels", choices=seasonal.LABELS, default="truth",
+                        help="how training matches are labelled: against the ground truth or "
+                             "against each traversal's own vote (default: truth)")
+    parser.add_argument("--models", default=None, metavar="LIST",
+                        help="models of the grid, e.g. sum,fremen:2,sliding_average:43200 (NAME "
+                             "takes all its grid parameters; default: the whole grid)")
+    parser.add_argument("--strategies", default=None, metavar="LIST",
+                        help="strategies of the grid, e.g. n_best:500,quantile:0.5,"
+                             "monte_carlo:250 (default: n_best 250/500/1000, quantile "
+                             "0.25/0.5/0.75, monte_carlo 250/500/1000)")
+    parser.add_argument("--ratio", type=float, default=0.8,
+                        help="ratio test of the matching (default: 0.8; BearNav 0.7)")
+    parser.add_argument("--max-dy", type=float, default=50.0, metavar="PX",
+                        help="drop matches whose vertical difference exceeds PX (default: 50)")
+    parser.add_argument("--tolerance", type=float, default=30.0, metavar="PX",
+                        help="a match is correct within PX of the true shift (default: 30)")
+    parser.add_argument("--spacing", type=float, default=30.0, metavar="DAYS",
+                        help="days between sessions, which the data sets do not record "
+                             "(default: 30)")
+    parser.add_argument("--alpha", type=float, default=0.05,
+                        help="significance level of the paired t-tests (default: 0.05)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed of the Monte-Carlo strategy (default: 0)")
+    parser.add_argument("--cache", default=None, metavar="DIR",
+                        help="feature cache (default: $TEMPJAX_CACHE or ~/.cache/tempjax)")
+    parser.add_argument("--no-cache", action="store_true", help="compute features afresh, "
+                        "write no cache")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    started = time.perf_counter()
+    out = Path(args.out)
+    report.check_out(out)  # before the work, not after it
+    dataset = load_grief(args.dataset, spacing=args.spacing * DAY)
+    settings = FeatureSettings(args.detector, args.features, args.upper).checked()
+    cache = False if args.no_cache else FeatureCache(args.cache)
+    specs = seasonal.default_models(dataset)
+    experiment = seasonal.seasonal_evaluation(
+        dataset, map_session=args.map_session,
+        train=None if args.train is None else seasonal.parse_sessions(args.train),
+        test=None if args.test is None else seasonal.parse_sessions(args.test),
+        settings=settings, cache=cache, ratio=args.ratio, max_dy=args.max_dy,
+        labels=args.labels, tolerance=args.tolerance,
+        model_specs=specs if args.models is None else grid.choose_models(specs, args.models),
+        strategy_grid=(grid.THESIS_STRATEGIES if args.strategies is None
+                       else grid.parse_strategies(args.strategies)),
+        alpha=args.alpha, seed=args.seed, show_progress=not args.quiet)
+    with report.staged_folder(out) as folder:
+        report.write_report(folder, experiment.result, experiment.summary,
+                            experiment.description())
+    rows, labels = experiment.summary.rows, experiment.result.labels
+    better = [labels[i] for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
+    best = min(range(1, len(rows)), key=lambda i: rows[i]["mean_deviation"])
+    print(f"{len(rows)} configurations x {len(experiment.result.sessions)} cases "
+          f"in {time.perf_counter() - started:.0f} s")
+    print(f"baseline (static all): mean deviation {rows[0]['mean_deviation']:.1f} px, "
+          f"r_c/a {rows[0]['r_ca']:.3f}")
+    print(f"lowest mean deviation: {labels[best]} {rows[best]['mean_deviation']:.1f} px")
+    print(f"significantly better than the baseline (p < {args.alpha:g}): "
+          + (", ".join(better) or "none"))
+    print(f"wrote {out}/results.md, results.csv, domination.csv and the figures")
+    return 0

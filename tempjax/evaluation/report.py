@@ -1,0 +1,220 @@
+"""Files of an evaluation: CSV tables, a Markdown report and PNG figures, written all or nothing."""
+from __future__ import annotations
+
+import contextlib
+import csv
+import math
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from .. import plot
+from .grid import COLUMNS, GridResult, Summary
+
+MARKER = "results.csv"  # a folder holding it is an earlier report and may be replaced
+TOP = 10
+
+
+@contextlib.contextmanager
+def staged_folder(out):
+    """A fresh folder beside `out` to write into; on success it becomes `out`, on any error it is
+    removed and `out` is left as it was. An existing `out` must be empty or an earlier report."""
+    out = Path(out)
+    check_out(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tag = uuid.uuid4().hex[:12]
+    staging = out.with_name(f".{out.name}.partial-{tag}")
+    staging.mkdir()
+    try:
+        yield staging
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    previous = None
+    if out.exists():
+        previous = out.with_name(f".{out.name}.previous-{tag}")
+        out.rename(previous)
+    staging.rename(out)
+    if previous is not None:
+        shutil.rmtree(previous, ignore_errors=True)
+
+
+def check_out(out) -> None:
+    """Raise ValueError unless `out` is absent, an empty folder or an earlier report."""
+    out = Path(out)
+    if out.exists():
+        if not out.is_dir():
+            raise ValueError(f"{out} exists and is not a folder")
+        if any(out.iterdir()) and not (out / MARKER).is_file():
+            raise ValueError(f"{out} is a non-empty folder that is not an earlier report (it has "
+                             f"no {MARKER}); choose another --out")
+
+
+def write_report(folder, result: GridResult, summary: Summary, description: dict) -> list[Path]:
+    """Write every file of the report into `folder`; `description` (name -> text) heads results.md.
+    Returns the paths written."""
+    folder = Path(folder)
+    written = [
+        _write_csv(folder / "results.csv", ("label",) + COLUMNS,
+                   [{"label": label, **row} for label, row in zip(result.labels, summary.rows)]),
+        _write_csv(folder / "domination.csv", ("label", "n_d", "n_s", "delta", "mean_deviation"),
+                   [{"label": result.labels[i], **{k: summary.rows[i][k] for k in
+                     ("n_d", "n_s", "delta", "mean_deviation")}} for i in _by_domination(summary)]),
+        _write_csv(folder / "pairwise.csv", ("first", "second", "statistic", "pvalue",
+                                             "first_better"), _pairs(result, summary)),
+        _write_csv(folder / "cases.csv", ("label", "session", "place", "selected", "n_matched",
+                                          "n_correct", "n_incorrect", "shift", "deviation"),
+                   _cases(result)),
+    ]
+    written.append(folder / "results.md")
+    written[-1].write_text(markdown(result, summary, description), encoding="utf-8")
+    order = _by_deviation(summary)
+    cdf_path = folder / "deviation_cdf.png"
+    plot.deviation_cdf(result.deviation, result.labels, highlight=[i for i in order if i][:TOP],
+                       baseline=0, limit=float(np.percentile(result.deviation, 99)) * 1.05,
+                       title="Heading deviation: the baseline and the ten best configurations"
+                       ).savefig(cdf_path)
+    bars_path = folder / "r_ca.png"
+    plot.bars([summary.rows[i]["r_ca"] for i in order], [result.labels[i] for i in order],
+              "r_c/a (correct / all matches)", baseline=order.index(0),
+              title="Share of correct matches per configuration (sorted by mean deviation)"
+              ).savefig(bars_path)
+    return written + [cdf_path, bars_path]
+
+
+def _by_deviation(summary: Summary) -> list[int]:
+    return sorted(range(len(summary.rows)),
+                  key=lambda i: (summary.rows[i]["mean_deviation"], i))
+
+
+def _by_domination(summary: Summary) -> list[int]:
+    return sorted(range(len(summary.rows)),
+                  key=lambda i: (-summary.rows[i]["delta"], summary.rows[i]["mean_deviation"], i))
+
+
+def _pairs(result: GridResult, summary: Summary):
+    tests = summary.tests
+    count = len(result.labels)
+    for i in range(count):
+        for j in range(count):
+            if i != j:
+                yield {"first": result.labels[i], "second": result.labels[j],
+                       "statistic": tests.statistic[i, j], "pvalue": tests.pvalue[i, j],
+                       "first_better": bool(tests.better[i, j])}
+
+
+def _cases(result: GridResult):
+    for index, label in enumerate(result.labels):
+        for case in range(len(result.sessions)):
+            yield {"label": label, "session": int(result.sessions[case]),
+                   "place": int(result.places[case]), "selected": int(result.selected[index, case]),
+                   "n_matched": int(result.n_matched[index, case]),
+                   "n_correct": int(result.n_correct[index, case]),
+                   "n_incorrect": int(result.n_incorrect[index, case]),
+                   "shift": float(result.shift[index, case]),
+                   "deviation": float(result.deviation[index, case])}
+
+
+def _write_csv(path: Path, columns, rows) -> Path:
+    with open(path, "w", newline="", encoding="utf-8") as file:
+        writer = csv.DictWriter(file, fieldnames=list(columns), extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({key: _cell(value) for key, value in row.items()})
+    return path
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return "true" if value else "false"
+    if isinstance(value, (float, np.floating)):
+        return "nan" if math.isnan(value) else f"{float(value):.6g}"
+    return str(value)
+
+
+_TABLE = (("configuration", "label"), ("selected", "selected"), ("n_matched", "n_matched"),
+          ("n_correct", "n_correct"), ("n_incorrect", "n_incorrect"), ("r_c/a", "r_ca"),
+          ("r_c/i", "r_ci"), ("mean dev.", "mean_deviation"), ("median dev.", "median_deviation"),
+          ("dev. < 35 px", "share_under_35"), ("n_d", "n_d"), ("n_s", "n_s"), ("δ", "delta"),
+          ("p vs baseline", "p_vs_baseline"), ("vs baseline", "vs_baseline"))
+
+
+def _table(result: GridResult, summary: Summary, indices) -> str:
+    lines = ["| " + " | ".join(title for title, _ in _TABLE) + " |",
+             "|" + "|".join("---" for _ in _TABLE) + "|"]
+    for index in indices:
+        row = {"label": result.labels[index], **summary.rows[index]}
+        cells = []
+        for _, key in _TABLE:
+            value = row[key]
+            if key == "label" and index == 0:
+                value = f"**{value}** (baseline)"
+            if key == "p_vs_baseline" and index == 0:
+                value = ""
+            cells.append(_markdown_cell(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _markdown_cell(value) -> str:
+    if isinstance(value, (float, np.floating)):
+        return "–" if math.isnan(value) else f"{float(value):.4g}"
+    return str(value)
+
+
+def verdict(result: GridResult, summary: Summary) -> str:
+    """Markdown: which configurations the paired t-tests find better or worse than the baseline."""
+    rows = summary.rows
+    winners = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
+    losers = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "worse"]
+    alpha, cases = summary.tests.alpha, len(result.sessions)
+    if winners:
+        text = (f"{len(winners)} configuration(s) have a significantly lower heading deviation "
+                f"than the baseline (paired t-test, p < {alpha:g}, {cases} paired cases): "
+                + ", ".join(result.labels[i] for i in winners) + ".")
+    else:
+        text = (f"No configuration has a significantly lower heading deviation than the baseline "
+                f"(paired t-test, p < {alpha:g}, {cases} paired cases).")
+    return text + f" {len(losers)} configuration(s) are significantly worse than the baseline."
+
+
+def best_table(result: GridResult, summary: Summary, count: int = TOP) -> str:
+    """Markdown: the baseline and the `count` configurations of lowest mean deviation."""
+    return _table(result, summary, [0] + [i for i in _by_deviation(summary) if i][:count])
+
+
+def domination_table(result: GridResult, summary: Summary) -> str:
+    """Markdown: n_d, n_s and δ of every configuration, by δ."""
+    lines = ["| configuration | n_d | n_s | δ | mean dev. |", "|---|---|---|---|---|"]
+    for index in _by_domination(summary):
+        row = summary.rows[index]
+        lines.append(f"| {result.labels[index]} | {row['n_d']} | {row['n_s']} | {row['delta']} | "
+                     f"{row['mean_deviation']:.4g} |")
+    return "\n".join(lines)
+
+
+def markdown(result: GridResult, summary: Summary, description: dict) -> str:
+    """results.md: the setup, the verdict against the baseline, the best configurations, the
+    domination table and the full table."""
+    count = min(TOP, len(summary.rows) - 1)
+    lines = ["# Seasonal evaluation", ""]
+    lines += [f"- {name}: {text}" for name, text in description.items()]
+    lines += [f"- test cases (traversal x local map), paired across configurations: "
+              f"{len(result.sessions)}",
+              f"- configurations: {len(result.labels)} (the baseline and "
+              f"{len(result.labels) - 1} temporal ones)", ""]
+    lines += ["## Against the baseline", "", verdict(result, summary), ""]
+    lines += [f"## The baseline and the {count} configurations of lowest mean deviation", "",
+              best_table(result, summary, count), ""]
+    lines += ["## Domination (paired t-tests of the deviations between every two configurations)",
+              "", "n_d: configurations it significantly beats; n_s: configurations that "
+              "significantly beat it; δ = n_d − n_s.", "", domination_table(result, summary), ""]
+    lines += ["## All configurations", "", _table(result, summary, range(len(result.labels))),
+              "", "Columns: means over the test cases; r_c/a = correct / all matches, r_c/i = "
+              "correct / (incorrect + 1); deviation = |true offset − estimated offset| in pixels.",
+              "", "Figures: deviation_cdf.png (the deviation's distribution), r_ca.png.", ""]
+    return "\n".join(lines)
