@@ -10,7 +10,8 @@ traversals):
   visited `map_interval` x U(0.5, 1.5) seconds after map m - 1. With probability
   `abort_probability` a traversal stops at a random map (the later maps are not visited).
 - Conditions: every traversal has a quality c = 1 - 0.4 Beta(2, 5) (weather, light) that scales
-  every detection probability of that traversal.
+  every detection probability of that traversal; with probability `adverse_probability` it is an
+  adverse one (rain, fog, low sun) with c = U(0.05, 0.35), where few features are found.
 - Behaviours (ground truth, `BEHAVIOURS`), each feature drawn with `behaviour_fractions`:
   stable (always there), daily (there only around its `peak_hour`, for 4-9 hours of the day: a
   shadow, a lit window), vanishing (there until its `change_time`, then gone for good), appearing
@@ -23,7 +24,10 @@ traversals):
   varies smoothly along the route (a moving sum of white noise over 11 maps) with standard deviation
   `shift_std`. A correct match has dx =
   shift + normal(0, pixel_noise) (truncated inside the tolerance); an incorrect one pairs the map
-  keypoint with a uniformly random view column outside the tolerance band, so labelling the matches
+  keypoint with a view column outside the tolerance band: with probability `alias_probability` the
+  look-alike in the map's repeated structure (windows, posts, trunks: a per-map offset of 2-8
+  tolerances from the true shift, so such wrong matches agree with each other and can outvote the
+  correct ones when few features are found), else a uniformly random column. So labelling the matches
   against the true shift with `tolerance` gives back exactly the states.
 """
 from __future__ import annotations
@@ -49,7 +53,7 @@ START = 1711929600  # 2024-04-01T00:00Z
 # probability that a match of a present feature is wrong, probability of a false match when absent.
 _DETECTION = np.array([(0.75, 0.95), (0.70, 0.95), (0.70, 0.95), (0.70, 0.95), (0.25, 0.60)])
 _WRONG = np.array([(0.01, 0.05), (0.03, 0.10), (0.02, 0.08), (0.02, 0.08), (0.25, 0.50)])
-_FALSE = np.array([(0.01, 0.04), (0.02, 0.06), (0.02, 0.06), (0.02, 0.06), (0.10, 0.25)])
+_FALSE = np.array([(0.01, 0.04), (0.06, 0.20), (0.06, 0.20), (0.06, 0.20), (0.10, 0.25)])
 _DAILY_SHARPNESS = 15.0  # how abruptly a daily feature appears and disappears around its window
 _SHIFT_SMOOTHING = 11  # maps over which the heading shift is correlated
 
@@ -124,14 +128,17 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
                    map_interval: float = 2.0, abort_probability: float = 0.05,
                    behaviour_fractions: dict | None = None, shift_std: float = 40.0,
                    pixel_noise: float = 3.0, tolerance: float = 30.0,
-                   image_size: tuple = (1024, 384)) -> SimulatedRoute:
+                   image_size: tuple = (1024, 384), alias_probability: float = 0.6,
+                   adverse_probability: float = 0.2) -> SimulatedRoute:
     """Simulate a teach-and-repeat route (see the module docstring for the generative model).
 
     num_maps: M local maps; features_per_map: features of each (F = M x features_per_map).
     days, traversals_per_day: T = days x traversals_per_day traversals. start: absolute seconds (an
     integer) of midnight of the first day. map_interval: mean seconds between consecutive maps.
     behaviour_fractions: {behaviour name: weight} (default `DEFAULT_FRACTIONS`; normalised).
-    shift_std, pixel_noise, tolerance, image_size: pixels. Deterministic for a seed.
+    shift_std, pixel_noise, tolerance, image_size: pixels. alias_probability: share of the wrong
+    matches that go to the map's repeated structure; adverse_probability: share of adverse
+    traversals. Deterministic for a seed.
     """
     num_maps = _at_least_one("num_maps", num_maps)
     features_per_map = _at_least_one("features_per_map", features_per_map)
@@ -146,12 +153,15 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
     pixel_noise = _checks.non_negative("pixel_noise", pixel_noise)
     tolerance = _checks.positive("tolerance", tolerance)
     width, height = _image_size(image_size)
+    alias_probability = _checks.probability("alias_probability", alias_probability)
+    adverse_probability = _checks.probability("adverse_probability", adverse_probability)
     settings = dict(num_maps=num_maps, features_per_map=features_per_map, days=days,
                     traversals_per_day=traversals_per_day, seed=seed, start=start,
                     map_interval=map_interval, abort_probability=abort_probability,
                     behaviour_fractions=dict(zip(BEHAVIOURS, fractions.tolist())),
                     shift_std=shift_std, pixel_noise=pixel_noise, tolerance=tolerance,
-                    image_size=[width, height])
+                    image_size=[width, height], alias_probability=alias_probability,
+                    adverse_probability=adverse_probability)
 
     rng = np.random.default_rng(seed)
     num_features = num_maps * features_per_map
@@ -160,7 +170,9 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
 
     visit_times, visit_mask = _visits(rng, num_maps, days, traversals_per_day, map_interval,
                                       abort_probability)
-    quality = (1.0 - 0.4 * rng.beta(2.0, 5.0, num_traversals)).astype(np.float32)
+    quality = 1.0 - 0.4 * rng.beta(2.0, 5.0, num_traversals)
+    adverse = rng.random(num_traversals) < adverse_probability
+    quality = np.where(adverse, rng.uniform(0.05, 0.35, num_traversals), quality).astype(np.float32)
 
     behaviour = rng.choice(len(BEHAVIOURS), num_features, p=fractions).astype(np.int8)
     detection = _uniform(rng, _DETECTION[behaviour])
@@ -186,8 +198,9 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
 
     keypoints = _keypoints(rng, num_features, width, height)
     shifts = np.where(visit_mask, _shifts(rng, num_maps, num_traversals, shift_std), np.nan)
+    alias_offsets = rng.choice([-1.0, 1.0], num_maps) * rng.uniform(2.0, 8.0, num_maps) * tolerance
     dx = _match_dx(rng, states, keypoints[:, 0], shifts[feature_map].astype(np.float32),
-                   pixel_noise, tolerance, width)
+                   pixel_noise, tolerance, width, alias_offsets[feature_map], alias_probability)
 
     index_in_map = np.tile(np.arange(features_per_map), num_maps)
     ids = np.char.add(np.char.add(index_in_map.astype(str), "_map"),
@@ -242,8 +255,10 @@ def _shifts(rng, num_maps, num_traversals, shift_std):
     return shift_std * smooth / np.sqrt(_SHIFT_SMOOTHING)
 
 
-def _match_dx(rng, states, x_map, shifts, pixel_noise, tolerance, width):
-    """[F, T] float32 dx of every match (NaN where state 0)."""
+def _match_dx(rng, states, x_map, shifts, pixel_noise, tolerance, width, alias_offsets,
+              alias_probability):
+    """[F, T] float32 dx of every match (NaN where state 0). alias_offsets: [F] offset (px) of
+    the look-alike of each feature's map from the true shift."""
     noise = np.clip(pixel_noise * rng.standard_normal(states.shape, dtype=np.float32),
                     -0.99 * tolerance, 0.99 * tolerance)
     correct = shifts + noise
@@ -255,6 +270,11 @@ def _match_dx(rng, states, x_map, shifts, pixel_noise, tolerance, width):
     column = rng.uniform(0.0, 1.0, states.shape).astype(np.float32) * (width - (high - low))
     column = np.where(column >= low, column + (high - low), column)
     incorrect = x_map - column
+    # The look-alike in the repeated structure, where it is inside the view image.
+    alias = shifts + alias_offsets[:, None].astype(np.float32) + noise
+    inside = (x_map - alias >= 0.0) & (x_map - alias < width)
+    aliased = inside & (rng.random(states.shape, dtype=np.float32) < alias_probability)
+    incorrect = np.where(aliased, alias, incorrect)
     return np.where(states == 1, correct,
                     np.where(states == -1, incorrect, np.nan)).astype(np.float32)
 
