@@ -11,8 +11,8 @@ import jax.numpy as jnp
 
 EULER_GAMMA = 0.5772156649015329
 
-# Ein(x) = E1(x) + gamma + ln x = sum_k (-1)^(k+1) x^k / (k k!); 14 terms reach float32 precision for
-# x <= 1 (the first term left out is 1 / (15 * 15!) ~ 5e-14).
+# Ein(x) = E1(x) + gamma + ln x = sum_k (-1)^(k+1) x^k / (k k!); 14 terms reach float32 precision
+# for x <= 1 (the first term left out is 1 / (15 * 15!) ~ 5e-14).
 _EIN = tuple((-1) ** (k + 1) / (k * math.factorial(k)) for k in range(1, 15))
 
 # x e^x E1(x) ~ P(1/x) / Q(1/x) for x >= 1, |error| < 2e-8 (Abramowitz & Stegun 5.1.56, a rational
@@ -31,8 +31,9 @@ def _horner(coefficients, x):
 def log_e1(x):
     """log E1(x) for x > 0 (float32, absolute error < 1e-6 plus the rounding of ~|log E1(x)|).
 
-    Series for x <= 1; for x > 1 the asymptotic form E1(x) = e^-x / x * P/Q in log space, which never
-    underflows (E1(100) ~ 4e-46 is below the float32 range, its log is -104.6). log E1(0) = +inf.
+    Series for x <= 1; for x > 1 the asymptotic form E1(x) = e^-x / x * P/Q in log space, which
+    never underflows (E1(100) ~ 4e-46 is below the float32 range, its log is -104.6).
+    log E1(0) = +inf.
     """
     x = jnp.asarray(x, jnp.float32)
     log_x = jnp.log(x)

@@ -38,4 +38,12 @@ MODELS = [
                       {"clip": (0.9, 0.1)}, {"clip": (-0.1, 0.9)}, {"clip": (0.1, 1.5)},
                       {"clip": (0.1, float("nan"))}),
           atol=5e-5),
+    Entry("periodic", lambda **kw: tj.models.periodic(**{"order": 2, **kw}),
+          bad_params=({"order": 0}, {"order": -1}, {"l2": -1.0}, {"learning_rate": 0.0},
+                      {"max_period": 3600}, {"order": 85}, {"check_every": 0}),
+          atol=5e-5),
+    Entry("periodic_shared", lambda **kw: tj.models.periodic(**{"order": 2, "shared": True, **kw}),
+          bad_params=({"tolerance": -1.0}, {"steps": -3}), atol=5e-5),
+    Entry("time_histogram", lambda **kw: tj.models.time_histogram(**{"bin_width": 3600.0, **kw}),
+          bad_params=({"period": 0.0}, {"bin_width": -1.0}, {"bin_width": 7000.0})),
 ]

@@ -9,12 +9,13 @@ special = pytest.importorskip("scipy.special")
 
 
 def float64_filter(times, detected, lambda_l, lambda_u, p_m, p_f, start, query):
-    """Rosen's recursion in float64 with scipy's E1 (linear space; fine where nothing underflows)."""
+    """Rosen's recursion in float64 with scipy's E1 (linear space: where nothing underflows)."""
     def survival(t):
         t = max(t - start, 0.0)
         if t == 0:
             return 1.0
-        return (special.exp1(lambda_l * t) - special.exp1(lambda_u * t)) / np.log(lambda_u / lambda_l)
+        difference = special.exp1(lambda_l * t) - special.exp1(lambda_u * t)
+        return difference / np.log(lambda_u / lambda_l)
 
     likelihood, lower, previous = 1.0, 0.0, 1.0
     for t, hit in zip(times, detected):
@@ -45,7 +46,8 @@ def test_matches_the_original_implementation(persistence_reference):
     after_each = []
     for step in range(history.num_steps):
         state = model.update(state, history.step(step))
-        after_each.append(np.asarray(model.predict(state, ref["times"][:, step]))[diagonal, diagonal])
+        scores = np.asarray(model.predict(state, ref["times"][:, step]))
+        after_each.append(scores[diagonal, diagonal])
     np.testing.assert_allclose(np.stack(after_each, axis=1), ref["posterior_at_observation"],
                                atol=1e-4)
 
@@ -71,7 +73,7 @@ def test_log_e1_is_accurate_and_never_underflows():
 
 def test_survives_where_the_prior_underflows():
     """After 2e6 s at lambda_l = 1e-4 the prior S(t) ~ e^-200 is far below float32 (E1 itself
-    underflows); the log-space filter still gives the posterior of a float64 log-space computation."""
+    underflows); the log-space filter still gives the posterior of a float64 log-space recursion."""
     times = np.arange(0.0, 2e6, 2000.0)
     detected = np.ones(len(times), bool)
     detected[3::7] = False
@@ -86,16 +88,17 @@ def test_survives_where_the_prior_underflows():
     assert posterior[2] < posterior[1] < posterior[0]
 
 
+def _log_e1_float64(x):
+    """log E1(x): scipy's E1 below 600 (where it is representable), else its asymptotic series."""
+    return np.log(special.exp1(x)) if x < 600 else -x - np.log(x) + np.log1p(-1 / x + 2 / x ** 2)
+
+
 def _log_posterior_float64(times, detected, lambda_l, lambda_u, p_m, p_f, query):
-    """The same recursion in float64 log space with scipy's exponentially scaled E1 (exp1(x) e^x)."""
+    """The same recursion in float64, in log space."""
     def log_s(t):
         if t <= 0:
             return 0.0
-        low, high = lambda_l * t, lambda_u * t
-        log_low = np.log(special.exp1(low) * np.exp(low)) - low if low < 500 else \
-            -low - np.log(low) - 1 / low
-        log_high = -high - np.log(high) - 1 / high + 2 / high ** 2 if high > 500 else \
-            np.log(special.exp1(high))
+        log_low, log_high = _log_e1_float64(lambda_l * t), _log_e1_float64(lambda_u * t)
         return log_low + np.log1p(-np.exp(log_high - log_low)) - np.log(np.log(lambda_u / lambda_l))
 
     start = times[0]
@@ -155,7 +158,7 @@ def test_out_of_order_observations_raise():
     with pytest.raises(ValueError, match=r"visit_times\[1, 1\]"):
         tj.fit(model, maps)
     state = tj.fit(model, tj.History.from_events([[0.0, 100.0]], [[1, 1]]))
-    with pytest.raises(ValueError, match="before the state's latest observation or initialization time 100.0"):
+    with pytest.raises(ValueError, match="latest observation or initialization time 100.0"):
         model.update(state, tj.History.from_events([[99.0]], [[1]]))
     # Masked steps and equal times are fine.
     tj.fit(model, tj.History.from_events([[0.0, 500.0, 100.0, 100.0]], [[1, 1, 0, 1]],

@@ -1,14 +1,15 @@
 """The persistence filter (Rosen, Mason & Leonard, ICRA 2016): P(a feature still exists at t).
 
-A feature exists from its initialization time t0 until an unknown time T with prior P(T - t0 > t) =
-S(t), the general-purpose survival function S(t) = [E1(lambda_l t) - E1(lambda_u t)] / ln(lambda_u /
-lambda_l). Every valid observation is a detector output y = (state == +1) with P(y | exists) = 1 - P_M
-and P(y | gone) = P_F. After observations y_1..y_N at t_1 <= ... <= t_N the posterior is
+A feature exists from its initialization time t0 until an unknown time T with prior
+P(T - t0 > t) = S(t), the general-purpose survival function
+S(t) = [E1(lambda_l t) - E1(lambda_u t)] / ln(lambda_u / lambda_l). Every valid observation is a
+detector output y = (state == +1) with P(y | exists) = 1 - P_M and P(y | gone) = P_F. After
+observations y_1..y_N at t_1 <= ... <= t_N the posterior is
 
     P(T > t | Y) = p(Y | T >= t_N) S(t - t0) / p(Y),   t >= t_N,
 
-where p(Y) = L_N + p(Y | T >= t_N) S(t_N - t0) and Rosen's lower partial sum obeys
-L_n = p(y_n | gone) [L_{n-1} + p(Y_{1:n-1} | T >= t_{n-1}) (S(t_{n-1} - t0) - S(t_n - t0))], L_0 = 0.
+where p(Y) = L_N + p(Y | T >= t_N) S(t_N - t0) and Rosen's lower partial sum obeys, with L_0 = 0,
+L_n = p(y_n | gone) [L_{n-1} + p(Y_{1:n-1} | T >= t_{n-1}) (S(t_{n-1} - t0) - S(t_n - t0))].
 Everything is kept in log space, so nothing underflows however long a feature has been observed.
 
 Order matters: observations are folded in time order. Within a history every feature's valid times
@@ -122,55 +123,60 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
         arrays["start"] = start
         return reference, arrays
 
-    def init(num_features: int, start, **parameters) -> PersistenceStats:
-        zeros = jnp.zeros(num_features, jnp.float32)
-        return PersistenceStats(start=start, latest=start, log_survival=zeros,
-                                log_likelihood=zeros,
-                                log_lower=jnp.full(num_features, -jnp.inf, jnp.float32),
-                                **parameters)
+    return make_model("persistence", params, _KERNEL, _check_time_order, init_options)
 
-    def update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
-        lambdas = (stats.lambda_l, stats.lambda_u, stats.log_norm)
 
-        def step(filter_state, row):
-            start, latest, log_s, log_likelihood, log_lower = filter_state
-            times, valid, states = row
-            if obs.group is not None:
-                times, valid = times[obs.group], valid[obs.group]
-            hit = states == 1
-            start = jnp.where(valid & jnp.isnan(start), times, start)
-            log_s_now = log_survival(times - start, *lambdas)
-            # log(S(t_{n-1}) - S(t_n)): the feature vanished between the two observations.
-            log_vanished = log_s + log1mexp(log_s_now - log_s)
-            new = (start, times, log_s_now,
-                   log_likelihood + jnp.where(hit, stats.log_hit_exists, stats.log_miss_exists),
-                   jnp.where(hit, stats.log_hit_gone, stats.log_miss_gone)
-                   + jnp.logaddexp(log_lower, log_likelihood + log_vanished))
-            return tuple(jnp.where(valid, a, b) for a, b in zip(new, filter_state)), None
+# The kernel reads every parameter from the state: all persistence models share its compiled code.
 
-        initial = (stats.start, stats.latest, stats.log_survival, stats.log_likelihood,
-                   stats.log_lower)
-        final, _ = jax.lax.scan(step, initial, (obs.times.T, obs.mask.T, obs.states.T))
-        return stats._replace(**dict(zip(("start", "latest", "log_survival", "log_likelihood",
-                                          "log_lower"), final)))
+def _init(num_features: int, start, **parameters) -> PersistenceStats:
+    zeros = jnp.zeros(num_features, jnp.float32)
+    return PersistenceStats(start=start, latest=start, log_survival=zeros,
+                            log_likelihood=zeros,
+                            log_lower=jnp.full(num_features, -jnp.inf, jnp.float32),
+                            **parameters)
 
-    def predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
-        started = ~jnp.isnan(stats.start)
-        start = jnp.where(started, stats.start, 0.0)[:, None]
-        times = jnp.maximum(offsets[None, :], stats.latest[:, None])
-        log_s = log_survival(times - start, stats.lambda_l[:, None], stats.lambda_u[:, None],
-                             stats.log_norm[:, None])
-        log_evidence = jnp.logaddexp(stats.log_lower, stats.log_likelihood + stats.log_survival)
-        # p(Y) = 0 only for observations the parameters call impossible (P_M = P_F = 0).
-        posterior = jnp.where(jnp.isfinite(log_evidence)[:, None],
-                              jnp.exp(stats.log_likelihood[:, None] + log_s
-                                      - log_evidence[:, None]), 0.0)
-        return jnp.where(started[:, None], jnp.minimum(posterior, 1.0), 1.0)
 
-    def check(state: ModelState, history: History) -> None:
-        _check_time_order(state, history)
+def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
+    lambdas = (stats.lambda_l, stats.lambda_u, stats.log_norm)
 
-    return make_model("persistence", params, Kernel(init, update, predict), check, init_options)
+    def step(filter_state, row):
+        start, latest, log_s, log_likelihood, log_lower = filter_state
+        times, valid, states = row
+        if obs.group is not None:
+            times, valid = times[obs.group], valid[obs.group]
+        hit = states == 1
+        start = jnp.where(valid & jnp.isnan(start), times, start)
+        log_s_now = log_survival(times - start, *lambdas)
+        # log(S(t_{n-1}) - S(t_n)): the feature vanished between the two observations.
+        log_vanished = log_s + log1mexp(log_s_now - log_s)
+        new = (start, times, log_s_now,
+               log_likelihood + jnp.where(hit, stats.log_hit_exists, stats.log_miss_exists),
+               jnp.where(hit, stats.log_hit_gone, stats.log_miss_gone)
+               + jnp.logaddexp(log_lower, log_likelihood + log_vanished))
+        return tuple(jnp.where(valid, a, b) for a, b in zip(new, filter_state)), None
+
+    initial = (stats.start, stats.latest, stats.log_survival, stats.log_likelihood,
+               stats.log_lower)
+    final, _ = jax.lax.scan(step, initial, (obs.times.T, obs.mask.T, obs.states.T))
+    return stats._replace(**dict(zip(("start", "latest", "log_survival", "log_likelihood",
+                                      "log_lower"), final)))
+
+
+def _predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
+    started = ~jnp.isnan(stats.start)
+    start = jnp.where(started, stats.start, 0.0)[:, None]
+    times = jnp.maximum(offsets[None, :], stats.latest[:, None])
+    log_s = log_survival(times - start, stats.lambda_l[:, None], stats.lambda_u[:, None],
+                         stats.log_norm[:, None])
+    log_evidence = jnp.logaddexp(stats.log_lower, stats.log_likelihood + stats.log_survival)
+    # p(Y) = 0 only for observations the parameters call impossible (P_M = P_F = 0).
+    posterior = jnp.where(jnp.isfinite(log_evidence)[:, None],
+                          jnp.exp(stats.log_likelihood[:, None] + log_s
+                                  - log_evidence[:, None]), 0.0)
+    return jnp.where(started[:, None], jnp.minimum(posterior, 1.0), 1.0)
+
+
+_KERNEL = Kernel(_init, _update, _predict)
 
 
 def _check_time_order(state: ModelState, history: History) -> None:
@@ -184,8 +190,8 @@ def _check_time_order(state: ModelState, history: History) -> None:
         row, column = (int(i) for i in np.argwhere(bad)[0])
         value = float(to_absolute(obs.times[row, column + 1], history.origin))
         earlier = float(to_absolute(before[row, column], history.origin))
-        raise ValueError(f"{rows}[{row}, {column + 1}] = {value!r} is earlier than {earlier!r} at a "
-                         f"previous step: the persistence filter needs observations in time order")
+        raise ValueError(f"{rows}[{row}, {column + 1}] = {value!r} is earlier than {earlier!r} at "
+                         "a previous step: the persistence filter needs observations in time order")
     if state.reference is None:
         return
     # The offsets exactly as the kernel will see them (float64 shift, one rounding to float32).
@@ -216,7 +222,8 @@ def _parameter(name: str, value, valid) -> np.ndarray:
     """A scalar or a 1-D array of float64 whose every entry passes `valid`."""
     array = _checks.as_numeric(name, value).astype(np.float64)
     if array.ndim > 1:
-        raise ValueError(f"{name} must be a scalar or one value per feature, got shape {array.shape}")
+        raise ValueError(f"{name} must be a scalar or one value per feature, got shape "
+                         f"{array.shape}")
     ok = valid(array)
     if not np.all(ok):
         flat = int(np.flatnonzero(~np.atleast_1d(ok))[0])

@@ -11,6 +11,8 @@ from typing import Callable
 from .base import TemporalModel
 from .counting import static, sum, weighted_sum
 from .fremen import fremen
+from .histogram import time_histogram
+from .periodic import periodic
 from .persistence import persistence
 from .sliding import sliding_average
 
@@ -59,3 +61,5 @@ register("weighted_sum", weighted_sum)
 register("sliding_average", sliding_average)
 register("persistence", persistence)
 register("fremen", fremen)
+register("periodic", periodic)
+register("time_histogram", time_histogram)

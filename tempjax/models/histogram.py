@@ -1,0 +1,62 @@
+"""Time-of-period histogram: the fraction of +1 states in each bin of the period (e.g. of the week).
+
+A baseline for periodic models: p(t) = k_b / n_b for the bin b of (t mod period), where n_b counts a
+feature's observations in that bin and k_b those with state +1; a bin without observations gives the
+feature's overall fraction (0.5 for a feature never observed). Bins start at the state's reference
+(the first history's origin, or an exact integer seconds), so that predictions depend only on times
+relative to it.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .. import _checks
+from ..history import Observations
+from .base import Kernel, TemporalModel, make_model
+
+
+class HistogramStats(NamedTuple):
+    """observed: [F, B] int32 observations per bin; matched: [F, B] int32 those with state +1."""
+
+    observed: jax.Array
+    matched: jax.Array
+
+
+def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> TemporalModel:
+    """Histogram of (t mod period) in bins of `bin_width` seconds (default: the week in 10 minutes);
+    predict gives P(state == +1) [F]. period must be a multiple of bin_width."""
+    period = _checks.positive("period", period)
+    bin_width = _checks.positive("bin_width", bin_width)
+    bins = round(period / bin_width)
+    if bins < 1 or abs(bins * bin_width - period) > 1e-9 * period:
+        raise ValueError(f"period = {period!r} must be a multiple of bin_width = {bin_width!r}")
+
+    def bin_of(offsets):
+        # fmod is exact in floating point, so the bin of an integer-second offset is exact.
+        return jnp.clip(jnp.floor(jnp.mod(offsets, period) / bin_width).astype(jnp.int32), 0,
+                        bins - 1)
+
+    def init(num_features: int) -> HistogramStats:
+        zeros = jnp.zeros((num_features, bins), jnp.int32)
+        return HistogramStats(zeros, zeros)
+
+    def update(stats: HistogramStats, obs: Observations) -> HistogramStats:
+        index = bin_of(obs.feature_times)
+        rows = jnp.broadcast_to(jnp.arange(index.shape[0])[:, None], index.shape)
+        valid = obs.feature_mask.astype(jnp.int32)
+        return HistogramStats(stats.observed.at[rows, index].add(valid),
+                              stats.matched.at[rows, index].add(valid * (obs.states == 1)))
+
+    def predict(stats: HistogramStats, offsets: jax.Array) -> jax.Array:
+        observed = jnp.take(stats.observed, bin_of(offsets), axis=1).astype(jnp.float32)
+        matched = jnp.take(stats.matched, bin_of(offsets), axis=1).astype(jnp.float32)
+        total = jnp.sum(stats.observed, axis=1).astype(jnp.float32)
+        overall = jnp.where(total > 0, jnp.sum(stats.matched, axis=1) / jnp.maximum(total, 1.0),
+                            0.5)
+        return jnp.where(observed > 0, matched / jnp.maximum(observed, 1.0), overall[:, None])
+
+    return make_model("time_histogram", {"period": period, "bin_width": bin_width},
+                      Kernel(init, update, predict))
