@@ -15,8 +15,6 @@ _PREFIX = "param_"
 
 
 def register(commands) -> None:
-    from ..models import registry
-
     parser = commands.add_parser(
         "predict", help="score every feature of a history at given times",
         description="Fit a temporal model on HISTORY (a History .npz written by History.save, or "
@@ -25,14 +23,22 @@ def register(commands) -> None:
         epilog="example: tempjax predict history.npz --model fremen --order 2 "
                "--at 2024-05-01T08:00 --at 1714600000 --out scores.csv")
     parser.add_argument("history", metavar="HISTORY", help="history file (.npz or .txt)")
-    parser.add_argument("--model", default="fremen", choices=registry.names(),
-                        help="temporal model (default: fremen)")
+    add_model_arguments(parser)
     parser.add_argument("--at", action="append", required=True, metavar="TIME",
                         help="prediction time: unix seconds or an ISO 8601 date (UTC unless it "
                              "says otherwise); repeat for several times")
     parser.add_argument("--out", metavar="FILE",
                         help="scores.npz (scores [F, Q], times, ids) or scores.csv "
                              "(default: CSV on standard output)")
+    parser.set_defaults(run=run)
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """--model and one option per model parameter (shared by the commands that build a model)."""
+    from ..models import registry
+
+    parser.add_argument("--model", default="fremen", choices=registry.names(),
+                        help="temporal model (default: fremen)")
     options = parser.add_argument_group(
         "model parameters", "each applies to the models named; values are numbers, "
                             "comma-separated lists, or 'none'")
@@ -41,11 +47,10 @@ def register(commands) -> None:
         options.add_argument(f"--{name.replace('_', '-')}", dest=_PREFIX + name,
                              default=argparse.SUPPRESS, metavar="VALUE",
                              help=f"default {defaults}")
-    parser.set_defaults(run=run)
 
 
-def run(args) -> int:
-    import tempjax as tj
+def model_from_args(args):
+    """The model that `add_model_arguments`' options describe."""
     from ..models import registry
 
     params = {key[len(_PREFIX):]: _value(key[len(_PREFIX):], text)
@@ -56,8 +61,14 @@ def run(args) -> int:
             options = ", ".join("--" + p.replace("_", "-") for p in accepted) or "none"
             raise ValueError(f"--{name.replace('_', '-')} is not a parameter of model "
                              f"{args.model!r} (its parameters: {options})")
-    model = registry.build(args.model, **params)
-    history = _read(Path(args.history))
+    return registry.build(args.model, **params)
+
+
+def run(args) -> int:
+    import tempjax as tj
+
+    model = model_from_args(args)
+    history = read_history_file(Path(args.history))
     times = np.array([parse_time(text) for text in args.at], np.float64)
     scores = np.asarray(model.predict(tj.fit(model, history), times))
     if args.out is None:
@@ -91,7 +102,8 @@ def _value(name: str, text: str):
     return values[0] if len(values) == 1 and "," not in text else tuple(values)
 
 
-def _read(path: Path):
+def read_history_file(path: Path):
+    """A History from a .npz (History.save) or a BearNav .txt file."""
     import tempjax as tj
 
     if not path.exists():

@@ -1,0 +1,72 @@
+"""tempjax select: the temporally local maps of a history at a time (which features to match)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .._time import parse_time
+from .predict import add_model_arguments, model_from_args, read_history_file
+
+
+def register(commands) -> None:
+    parser = commands.add_parser(
+        "select", help="select the features worth matching at a time",
+        description="Fit a temporal model on HISTORY (a History .npz or a BearNav history .txt), "
+                    "score every feature at TIME and select the features to match with a "
+                    "strategy, inside every local map (map layout) or over all features (event "
+                    "layout).",
+        epilog="example: tempjax select history.npz --model fremen --order 2 "
+               "--strategy n_best:500 --at 2024-05-01T08:00 --out selected.npz")
+    parser.add_argument("history", metavar="HISTORY", help="history file (.npz or .txt)")
+    add_model_arguments(parser)
+    parser.add_argument("--strategy", required=True, metavar="STRATEGY",
+                        help="all, n_best:N, quantile:P (P = the fraction discarded) or "
+                             "monte_carlo:N")
+    parser.add_argument("--at", required=True, metavar="TIME",
+                        help="time of the traversal: unix seconds or an ISO 8601 date (UTC unless "
+                             "it says otherwise)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed of monte_carlo (default: 0)")
+    parser.add_argument("--out", required=True, metavar="FILE",
+                        help="selected.npz: selected [F] bool, scores [F], feature_map [F] (map "
+                             "layout), ids [F] (where known), time, model, params, strategy")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import jax
+
+    import tempjax as tj
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ValueError(f"--out {out}: the file must end in .npz")
+    strategy = tj.strategies.parse(args.strategy)
+    model = model_from_args(args)
+    history = read_history_file(Path(args.history))
+    time = parse_time(args.at)
+    scores = np.asarray(model.predict(tj.fit(model, history), time))
+    groups = history.feature_map
+    selected = np.asarray(strategy.select(scores, groups, history.num_maps,
+                                          jax.random.key(args.seed)))
+    arrays = dict(selected=selected, scores=scores, time=np.float64(time),
+                  model=np.array(model.name),
+                  params=np.array(json.dumps(model.params, default=_plain)),
+                  strategy=np.array(strategy.label))
+    if groups is not None:
+        arrays["feature_map"] = groups
+    if history.ids is not None:
+        arrays["ids"] = history.ids
+    np.savez(out, **arrays)
+    where = (f"in {history.num_maps} local maps" if groups is not None
+             else "over all features (event layout)")
+    print(f"selected {int(selected.sum())} of {len(selected)} features {where} with "
+          f"{model.name} and {strategy.label} at {args.at} -> {out}", file=sys.stderr)
+    return 0
+
+
+def _plain(value):
+    return np.asarray(value).tolist()
