@@ -13,7 +13,6 @@ and local map.
 from __future__ import annotations
 
 import zlib
-from functools import partial
 from typing import NamedTuple, Sequence
 
 import jax
@@ -214,21 +213,20 @@ def selections(training: History, test: Traversals, configurations: Sequence[Con
 
 
 def _select(kind: str, parameters, scores, feature_map, num_maps, key) -> np.ndarray:
-    """[P, Q, F] masks of one strategy kind with P parameters, in one compiled call."""
-    for value in parameters:
-        strategies.strategy(kind, value)  # host-side validation
-    values = np.asarray([0.0 if value is None else value for value in parameters], np.float64)
-    values = values[:, None] * np.ones(scores.shape[0])             # [P, Q]
-    values = values.astype(np.float32 if kind == "quantile" else np.int32)
+    """[P, Q, F] masks of one strategy kind with P parameters, in one (compiled) call: the
+    strategies batch over leading axes with one parameter per batch row."""
     batch = jnp.broadcast_to(scores, (len(parameters),) + scores.shape)
-    return np.asarray(_select_compiled(kind, batch, values, jnp.asarray(feature_map), num_maps,
-                                       key))
-
-
-@partial(jax.jit, static_argnums=(0, 4))
-def _select_compiled(kind, scores, values, feature_map, num_maps, key):
-    # Every parameter of a kind shares one compiled function (the parameters are traced).
-    return strategies.Strategy(kind, values).select(scores, feature_map, num_maps, key)
+    if kind == "all":
+        return np.asarray(strategies.all(batch, feature_map, num_maps))
+    values = np.asarray(parameters, np.float64)[:, None] * np.ones(scores.shape[0])   # [P, Q]
+    if kind == "quantile":
+        return np.asarray(strategies.quantile(batch, values, feature_map, num_maps))
+    values = np.round(values).astype(np.int64)
+    if kind == "n_best":
+        return np.asarray(strategies.n_best(batch, values, feature_map, num_maps))
+    if kind == "monte_carlo":
+        return np.asarray(strategies.monte_carlo(batch, values, key, feature_map, num_maps))
+    raise ValueError(f"unknown strategy {kind!r}; choose from {strategies.KINDS}")
 
 
 def _vote(configurations, test: Traversals, keep: np.ndarray, tolerance: float) -> GridResult:
