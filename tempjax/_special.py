@@ -33,18 +33,22 @@ def log_e1(x):
 
     Series for x <= 1; for x > 1 the asymptotic form E1(x) = e^-x / x * P/Q in log space, which
     never underflows (E1(100) ~ 4e-46 is below the float32 range, its log is -104.6).
-    log E1(0) = +inf.
+    log E1(0) = +inf. One logarithm serves both branches.
     """
     x = jnp.asarray(x, jnp.float32)
     log_x = jnp.log(x)
-    small = jnp.minimum(x, 1.0)
-    series = jnp.log(-EULER_GAMMA - jnp.minimum(log_x, 0.0) + small * _horner(_EIN, small))
+    small = x <= 1.0
+    below = jnp.minimum(x, 1.0)
+    series = -EULER_GAMMA - jnp.minimum(log_x, 0.0) + below * _horner(_EIN, below)
     u = 1.0 / jnp.maximum(x, 1.0)
-    asymptotic = -x - log_x + jnp.log(_horner(_NUMERATOR, u) / _horner(_DENOMINATOR, u))
-    return jnp.where(x <= 1.0, series, asymptotic)
+    ratio = _horner(_NUMERATOR, u) / _horner(_DENOMINATOR, u)
+    return jnp.log(jnp.where(small, series, ratio)) + jnp.where(small, 0.0, -x - log_x)
 
 
 def log1mexp(x):
-    """log(1 - e^x) for x <= 0 (-inf at 0), accurate at both ends (Maechler's two branches)."""
-    x = jnp.minimum(x, 0.0)
-    return jnp.where(x > -math.log(2.0), jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+    """log(1 - e^x) for x <= 0 (-inf at 0), to an absolute error of a float32 rounding.
+
+    One expm1 serves the whole range: where e^x is small, 1 - e^x rounds to nearly 1 and its log
+    keeps an absolute error below 1e-7, which is what sums of log-probabilities need.
+    """
+    return jnp.log(-jnp.expm1(jnp.minimum(x, 0.0)))

@@ -1,0 +1,133 @@
+"""The persistence filter against a numpy implementation of the same log-space recursion.
+
+Histories: event layout, F features x 128 observations each at random unix-second times over four
+weeks, states -1/0/+1 at random (detected = +1), one parameter set for all features (lambda_l =
+1e-7, lambda_u = 1e-4 1/s, P_M = 0.2, P_F = 0.05), each feature starting at its first observation.
+
+- `fit+predict`: `tj.fit(model, history)` then `model.predict(state, t)` (one time), what a user
+  calls: validation (including the time-order check), padding and transfers included.
+- `kernel`: `model.kernel.update` + `model.kernel.predict` compiled together on device arrays.
+- numpy: the same recursion, vectorised over the features with a loop over the 128 steps, in
+  float64, with the same log E1 (series for x <= 1, the Abramowitz-Stegun rational form above);
+  timed on at most `NUMPY_FEATURES` features and scaled linearly (its cost is linear in F).
+
+The candidates of a size run interleaved (one call each per round); figures are medians. The
+posteriors are checked against numpy's (1e-4).
+
+Run: python -m benchmarks persistence --sizes 1e4,1e5 --repeats 5
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import tempjax as tj
+from tempjax._time import bucket
+from tempjax.models.base import device_observations
+
+from ._harness import Row, median, time_interleaved
+
+STEPS = 128
+NUMPY_FEATURES = 100_000
+EPOCH = 1_700_000_000
+PARAMETERS = {"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2, "P_F": 0.05}
+_EIN = [(-1) ** (k + 1) / (k * math.factorial(k)) for k in range(1, 15)]
+_NUMERATOR = (1.0, 8.5733287401, 18.0590169730, 8.6347608925, 0.2677737343)
+_DENOMINATOR = (1.0, 9.5733223454, 25.6329561486, 21.0996530827, 3.9584969228)
+
+
+def make_history(features: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    times = EPOCH + np.sort(rng.integers(0, 28 * 86400, (features, STEPS)), axis=1)
+    states = rng.integers(-1, 2, (features, STEPS), dtype=np.int8)
+    return tj.History.from_events(times, states), (times, states)
+
+
+def numpy_log_e1(x):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        small = np.minimum(x, 1.0)
+        ein = small * np.polyval(_EIN[::-1], small)
+        series = np.log(-0.5772156649015329 - np.log(small) + ein)
+        u = 1.0 / np.maximum(x, 1.0)
+        rational = np.polyval(_NUMERATOR[::-1], u) / np.polyval(_DENOMINATOR[::-1], u)
+        asymptotic = -x - np.log(np.maximum(x, 1.0)) + np.log(rational)
+    return np.where(x <= 1.0, series, asymptotic)
+
+
+def numpy_log1mexp(x):
+    x = np.minimum(x, 0.0)
+    with np.errstate(divide="ignore"):
+        return np.where(x > -math.log(2.0), np.log(-np.expm1(x)), np.log1p(-np.exp(x)))
+
+
+def numpy_log_survival(elapsed, lambda_l, lambda_u):
+    positive = elapsed > 0
+    elapsed = np.where(positive, elapsed, 1.0)
+    low, high = numpy_log_e1(lambda_l * elapsed), numpy_log_e1(lambda_u * elapsed)
+    value = low + numpy_log1mexp(high - low) - math.log(math.log(lambda_u / lambda_l))
+    return np.where(positive, np.minimum(value, 0.0), 0.0)
+
+
+def numpy_filter(times, states, query):
+    """Posterior at `query` of every feature: Rosen's recursion in log space, float64."""
+    lambda_l, lambda_u = PARAMETERS["lambda_l"], PARAMETERS["lambda_u"]
+    p_m, p_f = PARAMETERS["P_M"], PARAMETERS["P_F"]
+    start = times[:, 0].astype(np.float64)
+    log_s = np.zeros(len(times))
+    log_likelihood = np.zeros(len(times))
+    log_lower = np.full(len(times), -np.inf)
+    for step in range(times.shape[1]):
+        hit = states[:, step] == 1
+        log_now = numpy_log_survival(times[:, step] - start, lambda_l, lambda_u)
+        vanished = log_s + numpy_log1mexp(log_now - log_s)
+        log_lower = (np.where(hit, math.log(p_f), math.log1p(-p_f))
+                     + np.logaddexp(log_lower, log_likelihood + vanished))
+        log_likelihood = log_likelihood + np.where(hit, math.log1p(-p_m), math.log(p_m))
+        log_s = log_now
+    log_evidence = np.logaddexp(log_lower, log_likelihood + log_s)
+    log_query = numpy_log_survival(query - start, lambda_l, lambda_u)
+    return np.exp(log_likelihood + log_query - log_evidence)
+
+
+def run(sizes, repeats) -> list[Row]:
+    rows = []
+    model = tj.models.persistence(**PARAMETERS)
+    for features in sizes:
+        history, (times, states) = make_history(features)
+        query = float(times.max() + 3600)
+        subset = min(features, NUMPY_FEATURES)
+        scale = features / subset
+        calls = {"fit+predict": lambda: model.predict(tj.fit(model, history), query)}
+        kernel_call, kernel_args = _bare_kernel(model, history, query)
+        calls["kernel"] = lambda: kernel_call(*kernel_args)
+        calls["numpy"] = lambda: numpy_filter(times[:subset], states[:subset], query)
+        first = {name: time_interleaved({name: calls[name]}, 1)[name][0]
+                 for name in ("fit+predict", "kernel")}
+        np.testing.assert_allclose(np.asarray(calls["fit+predict"]())[:subset], calls["numpy"](),
+                                   atol=1e-4, err_msg=f"persistence at {features} features")
+        seconds = time_interleaved(calls, repeats)
+        numpy_runs = [s * scale for s in seconds["numpy"]]
+        notes = {"steps": STEPS, "padded_features": bucket(features),
+                 "numpy_features": subset, "device": str(jax.devices()[0]), "repeats": repeats}
+        for case in ("fit+predict", "kernel"):
+            rows.append(Row("persistence", case, features, STEPS, first[case],
+                            median(seconds[case]), median(numpy_runs), seconds[case], numpy_runs,
+                            dict(notes)))
+        del history, times, states, calls, kernel_args
+    return rows
+
+
+def _bare_kernel(model, history, query):
+    kernel = model.kernel
+
+    @jax.jit
+    def update_and_predict(stats, obs, offsets):
+        return kernel.predict(kernel.update(stats, obs), offsets)
+
+    obs = device_observations(history, bucket(history.num_features), history.origin)
+    stats = model.init(history.num_features).stats
+    offsets = jnp.asarray([query - history.origin], jnp.float32)
+    return update_and_predict, (stats, obs, offsets)

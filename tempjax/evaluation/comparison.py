@@ -1,0 +1,161 @@
+"""Temporal models compared as predictors: Brier score (MSE), log loss and ROC AUC of their
+predictions against observations made later (e.g. a test week, or ground-truth presence)."""
+from __future__ import annotations
+
+from typing import Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+from .. import _checks
+from ..history import History
+from ..models.base import ModelState, TemporalModel, fit
+from .predictive import brier_score, log_loss, roc_auc
+
+_QUERY_BLOCK = 4096  # prediction times per call (scores [F, block] at a time)
+
+
+class PredictiveScores(NamedTuple):
+    """One model's scores over every target. brier, log_loss: NaN when its scores are not all
+    probabilities in [0, 1]; roc_auc: NaN without both outcomes among the targets."""
+
+    model: str
+    brier: float
+    log_loss: float
+    roc_auc: float
+    targets: int
+
+
+class PredictiveComparison(NamedTuple):
+    """rows: one PredictiveScores per model, in the order given. predictions: {model: [F, T]
+    float32} the prediction at every target (0 where the target history has no observation)."""
+
+    rows: list
+    predictions: dict
+
+    def table(self, digits: int = 4) -> str:
+        """The rows as a Markdown table."""
+        lines = ["| model | MSE (Brier) | log loss | ROC AUC | targets |",
+                 "|---|---:|---:|---:|---:|"]
+        for row in self.rows:
+            values = [f"{value:.{digits}f}" for value in (row.brier, row.log_loss, row.roc_auc)]
+            lines.append(f"| {row.model} | " + " | ".join(values) + f" | {row.targets} |")
+        return "\n".join(lines)
+
+    def best(self, metric: str = "brier") -> str:
+        """The name of the model with the best `metric` (lowest brier / log_loss, highest roc_auc)."""
+        if metric not in ("brier", "log_loss", "roc_auc"):
+            raise ValueError(f"metric must be 'brier', 'log_loss' or 'roc_auc', got {metric!r}")
+        values = np.array([getattr(row, metric) for row in self.rows])
+        if metric == "roc_auc":
+            values = -values
+        return self.rows[int(np.nanargmin(values))].model
+
+
+def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], training: History,
+               targets: History, observations: History | None = None,
+               step: float | None = None) -> PredictiveComparison:
+    """Fit every model on `training` and score its predictions of `targets`.
+
+    targets: a History of the later outcomes (an outcome is state == +1) at their times and
+    features. observations: optional History of what was observed while the targets happened
+    (e.g. noisy detections, where the targets are ground truth): the models are then also updated
+    with it, `step` seconds at a time, and every target is predicted from the state holding the
+    observations made before its step began (online filtering). Without it, every target is
+    predicted from the training fit alone.
+    models: {name: model}, or a sequence of models named by model.name.
+    """
+    named = _named(models)
+    if not isinstance(training, History) or not isinstance(targets, History):
+        raise TypeError("training and targets must be tempjax Histories")
+    _checks.check_same("targets.num_features", targets.num_features, "training.num_features",
+                       training.num_features)
+    if observations is not None:
+        if not isinstance(observations, History):
+            raise TypeError(f"observations must be a tempjax History, got "
+                            f"{type(observations).__name__}")
+        _checks.check_same("observations.num_features", observations.num_features,
+                           "training.num_features", training.num_features)
+        if step is None:
+            raise ValueError("step (seconds) is needed with observations")
+        step = _checks.positive("step", step)
+    elif step is not None:
+        raise ValueError("step is used only with observations")
+
+    mask = targets.mask
+    outcomes = targets.states == 1
+    rows, predictions = [], {}
+    for name, model in named.items():
+        state = fit(model, training)
+        if observations is None:
+            predicted = predict_at(model, state, targets)
+        else:
+            predicted = _filtered(model, state, targets, observations, step)
+        predictions[name] = predicted
+        rows.append(_scores(name, predicted, outcomes, mask))
+    return PredictiveComparison(rows, predictions)
+
+
+def predict_at(model: TemporalModel, state: ModelState, targets: History, where=None):
+    """[F, T] float32 predictions of `model` in `state` at the time of every valid observation of
+    `targets` (restricted to `where` [F, T] if given); 0 elsewhere."""
+    times = targets.times
+    valid = targets.mask if where is None else targets.mask & where
+    predicted = np.zeros(times.shape, np.float32)
+    query = np.unique(times[valid])
+    position = np.searchsorted(query, times)
+    features = np.broadcast_to(np.arange(times.shape[0])[:, None], times.shape)
+    for start in range(0, len(query), _QUERY_BLOCK):
+        block = query[start:start + _QUERY_BLOCK]
+        scores = np.asarray(model.predict(state, block))
+        inside = valid & (position >= start) & (position < start + len(block))
+        predicted[inside] = scores[features[inside], position[inside] - start]
+    return predicted
+
+
+def _filtered(model, state, targets: History, observations: History, step: float):
+    """Predictions of each target from the state updated with the observations before its step."""
+    target_times, observed_times = targets.times[targets.mask], observations.times[
+        observations.mask]
+    if target_times.size == 0:
+        return np.zeros(targets.times.shape, np.float32)
+    start = min(target_times.min(), observed_times.min(initial=np.inf))
+    stop = max(target_times.max(), observed_times.max(initial=-np.inf))
+    predicted = np.zeros(targets.times.shape, np.float32)
+    for low in np.arange(start, stop + step, step):
+        high = low + step
+        inside = (targets.times >= low) & (targets.times < high)
+        if (inside & targets.mask).any():
+            predicted += predict_at(model, state, targets, where=inside)
+        chunk = observations.window(low, high)
+        if chunk.num_observations:
+            state = model.update(state, chunk)
+    return predicted
+
+
+def _scores(name: str, predicted, outcomes, mask) -> PredictiveScores:
+    selected = predicted[mask]
+    probabilities = bool(np.all((selected >= 0) & (selected <= 1)))
+    return PredictiveScores(
+        name,
+        brier_score(predicted, outcomes, mask) if probabilities else float("nan"),
+        log_loss(predicted, outcomes, mask) if probabilities else float("nan"),
+        roc_auc(predicted, outcomes, mask), int(mask.sum()))
+
+
+def _named(models) -> dict:
+    if isinstance(models, Mapping):
+        named = dict(models)
+    else:
+        named = {}
+        for model in models:
+            name = getattr(model, "name", None)
+            if name in named:
+                raise ValueError(f"two models are named {name!r}: pass a {{name: model}} mapping")
+            named[name] = model
+    if not named:
+        raise ValueError("models is empty")
+    for name, model in named.items():
+        if not isinstance(model, TemporalModel):
+            raise TypeError(f"models[{name!r}] must be a TemporalModel, got "
+                            f"{type(model).__name__}")
+    return named
