@@ -72,6 +72,11 @@ def thesis_models(spacing: float = 30 * DAY, span: float | None = None) -> list[
     spacing: seconds between sessions; span: seconds the data covers (default 12 x spacing). FreMEn
     looks for periods span / k down to twice the spacing (the shortest period sessions that far
     apart can show); the sliding average uses the thesis' 12 h and also the session spacing.
+
+    The periodic model is left out: it starts from FreMEn's candidates max_period // k down to 2 h,
+    so reaching periods that sessions a month apart can show takes thousands of candidates (a
+    year: 4320, more memory than a machine has at 10,000 features), and any affordable max_period
+    gives only periods far shorter than twice the spacing, which such sessions alias.
     """
     spacing = _checks.positive("spacing", spacing)
     span = 12 * spacing if span is None else _checks.positive("span", span)
