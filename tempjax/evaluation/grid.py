@@ -73,10 +73,8 @@ def thesis_models(spacing: float = 30 * DAY, span: float | None = None) -> list[
     looks for periods span / k down to twice the spacing (the shortest period sessions that far
     apart can show); the sliding average uses the thesis' 12 h and also the session spacing.
 
-    The periodic model is left out: it starts from FreMEn's candidates max_period // k down to 2 h,
-    so reaching periods that sessions a month apart can show takes thousands of candidates (a
-    year: 4320, more memory than a machine has at 10,000 features), and any affordable max_period
-    gives only periods far shorter than twice the spacing, which such sessions alias.
+    The periodic model (order 1, frequencies shared per local map) starts from FreMEn's candidates
+    span // k down to 2 h, which is all its grid allows (periods below twice the spacing alias).
     """
     spacing = _checks.positive("spacing", spacing)
     span = 12 * spacing if span is None else _checks.positive("span", span)
@@ -94,6 +92,7 @@ def thesis_models(spacing: float = 30 * DAY, span: float | None = None) -> list[
         # the high miss rate of seasonal images.
         ModelSpec("persistence", 0.1, {"P_M": 0.1}),
         ModelSpec("persistence", 0.9, {"P_M": 0.9}),
+        ModelSpec("periodic", 1.0, {"order": 1, "shared": True, "max_period": longest}),
     ]
 
 
