@@ -1,4 +1,4 @@
-"""The periodic model's fit against a per-feature loop: numpy start + scipy L-BFGS, feature by feature.
+"""The periodic model's fit against a per-feature loop (numpy start + scipy L-BFGS per feature).
 
 Histories: event layout, F features x 128 observations at random unix-second times over four weeks;
 feature f has logit p(t) = -0.5 + 2 cos(2 pi t / P_f + phase_f), P_f drawn from 12 h, 24 h, 26.3 h
@@ -12,8 +12,9 @@ and 168 h, states +1 / 0 drawn from p. Model: `tj.models.periodic(order=2)` (its
   17-point grid) and the same objective (Bernoulli negative log-likelihood + l2 |coefficients|^2)
   minimised over frequencies and coefficients by scipy.optimize.minimize (L-BFGS-B, analytic
   gradient), then the model's rule (frequencies within the data's resolution of their FreMEn
-  candidate put back on it) and L-BFGS-B on the coefficients again. Timed on `LOOP_FEATURES` features and scaled linearly to F (each feature costs the
-  same on average); the mean objective reached by both, per feature, is in the notes.
+  candidate put back on it) and L-BFGS-B on the coefficients again. Timed on `LOOP_FEATURES`
+  features and scaled linearly to F (each feature costs the same on average); the mean objective
+  reached by both, per feature, is in the notes.
 
 Run: python -m benchmarks periodic --sizes 1e4,1e5 --repeats 3
 """

@@ -28,15 +28,15 @@ def _horner(coefficients, x):
     return total
 
 
-def log_e1(x):
+def log_e1(x, log_x=None):
     """log E1(x) for x > 0 (float32, absolute error < 1e-6 plus the rounding of ~|log E1(x)|).
 
     Series for x <= 1; for x > 1 the asymptotic form E1(x) = e^-x / x * P/Q in log space, which
     never underflows (E1(100) ~ 4e-46 is below the float32 range, its log is -104.6).
-    log E1(0) = +inf. One logarithm serves both branches.
+    log E1(0) = +inf. One logarithm serves both branches; `log_x`, if the caller has it, saves one.
     """
     x = jnp.asarray(x, jnp.float32)
-    log_x = jnp.log(x)
+    log_x = jnp.log(x) if log_x is None else log_x
     small = x <= 1.0
     below = jnp.minimum(x, 1.0)
     series = -EULER_GAMMA - jnp.minimum(log_x, 0.0) + below * _horner(_EIN, below)

@@ -1,6 +1,7 @@
 """Landmark presence data in the layout of Perpetua (Saavedra-Ruiz et al., github
 montrealrobotics/perpetua-code): one .npz file per sequence with, for each landmark L, `l{L}_obs`
-(noisy 0/1 detections) at `l{L}_obs_t` (seconds) and the true presence `l{L}_gt_obs` at `l{L}_gt_t`."""
+(noisy 0/1 detections) at `l{L}_obs_t` (seconds) and the true presence `l{L}_gt_obs` at
+`l{L}_gt_t`."""
 from __future__ import annotations
 
 import re

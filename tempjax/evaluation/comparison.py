@@ -42,7 +42,7 @@ class PredictiveComparison(NamedTuple):
         return "\n".join(lines)
 
     def best(self, metric: str = "brier") -> str:
-        """The name of the model with the best `metric` (lowest brier / log_loss, highest roc_auc)."""
+        """The model with the best `metric` (lowest brier / log_loss, highest roc_auc)."""
         if metric not in ("brier", "log_loss", "roc_auc"):
             raise ValueError(f"metric must be 'brier', 'log_loss' or 'roc_auc', got {metric!r}")
         values = np.array([getattr(row, metric) for row in self.rows])

@@ -57,18 +57,31 @@ class PersistenceStats(NamedTuple):
     log_miss_gone: jax.Array
 
 
-_PARAMETERS = ("lambda_l", "lambda_u", "log_norm", "log_hit_exists", "log_miss_exists",
-               "log_hit_gone", "log_miss_gone")
+class Prior(NamedTuple):
+    """The survival prior's constants (shapes broadcast against the elapsed times)."""
+
+    lambda_l: jax.Array
+    lambda_u: jax.Array
+    log_lambda_l: jax.Array
+    log_lambda_u: jax.Array
+    log_norm: jax.Array
 
 
-def log_survival(elapsed, lambda_l, lambda_u, log_norm):
-    """log S(elapsed) of the general-purpose prior; 0 for elapsed <= 0. Shapes broadcast."""
+def prior(lambda_l, lambda_u, log_norm) -> Prior:
+    """The constants of rates lambda_l < lambda_u (1/s); log_norm = log ln(lambda_u / lambda_l)."""
+    return Prior(lambda_l, lambda_u, jnp.log(lambda_l), jnp.log(lambda_u), log_norm)
+
+
+def log_survival(elapsed, constants: Prior):
+    """log S(elapsed) of the general-purpose prior; 0 for elapsed <= 0."""
     positive = elapsed > 0
     elapsed = jnp.where(positive, elapsed, 1.0)
-    log_e1_low = log_e1(lambda_l * elapsed)
-    log_e1_high = log_e1(lambda_u * elapsed)  # the smaller of the two: lambda_u > lambda_l
+    log_elapsed = jnp.log(elapsed)  # one logarithm for both arguments
+    log_e1_low = log_e1(constants.lambda_l * elapsed, constants.log_lambda_l + log_elapsed)
+    # The smaller of the two (lambda_u > lambda_l).
+    log_e1_high = log_e1(constants.lambda_u * elapsed, constants.log_lambda_u + log_elapsed)
     log_difference = log_e1_low + log1mexp(log_e1_high - log_e1_low)
-    return jnp.where(positive, jnp.minimum(log_difference - log_norm, 0.0), 0.0)
+    return jnp.where(positive, jnp.minimum(log_difference - constants.log_norm, 0.0), 0.0)
 
 
 def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1,
@@ -137,7 +150,7 @@ def _init(num_features: int, start, **parameters) -> PersistenceStats:
 
 
 def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
-    lambdas = (stats.lambda_l, stats.lambda_u, stats.log_norm)
+    constants = prior(stats.lambda_l, stats.lambda_u, stats.log_norm)
 
     def step(filter_state, row):
         start, latest, log_s, log_likelihood, log_lower = filter_state
@@ -146,7 +159,7 @@ def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
             times, valid = times[obs.group], valid[obs.group]
         hit = states == 1
         start = jnp.where(valid & jnp.isnan(start), times, start)
-        log_s_now = log_survival(times - start, *lambdas)
+        log_s_now = log_survival(times - start, constants)
         # log(S(t_{n-1}) - S(t_n)): the feature vanished between the two observations.
         log_vanished = log_s + log1mexp(log_s_now - log_s)
         new = (start, times, log_s_now,
@@ -166,8 +179,8 @@ def _predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
     started = ~jnp.isnan(stats.start)
     start = jnp.where(started, stats.start, 0.0)[:, None]
     times = jnp.maximum(offsets[None, :], stats.latest[:, None])
-    log_s = log_survival(times - start, stats.lambda_l[:, None], stats.lambda_u[:, None],
-                         stats.log_norm[:, None])
+    log_s = log_survival(times - start, prior(stats.lambda_l[:, None], stats.lambda_u[:, None],
+                                              stats.log_norm[:, None]))
     log_evidence = jnp.logaddexp(stats.log_lower, stats.log_likelihood + stats.log_survival)
     # p(Y) = 0 only for observations the parameters call impossible (P_M = P_F = 0).
     posterior = jnp.where(jnp.isfinite(log_evidence)[:, None],
@@ -183,8 +196,11 @@ def _check_time_order(state: ModelState, history: History) -> None:
     """Valid times must not decrease along the steps, nor go before the state's latest / t0."""
     obs = history.observations()
     rows = "visit_times" if obs.group is not None else "times"
-    masked = np.where(obs.mask, obs.times, -np.inf)
-    before = np.maximum.accumulate(masked, axis=1)[:, :-1]
+    if np.all(obs.mask[:, 1:] <= obs.mask[:, :-1]):
+        # Every row's valid steps come first (the usual case): neighbours are enough.
+        before = obs.times[:, :-1]
+    else:
+        before = np.maximum.accumulate(np.where(obs.mask, obs.times, -np.inf), axis=1)[:, :-1]
     bad = obs.mask[:, 1:] & (obs.times[:, 1:] < before)
     if bad.any():
         row, column = (int(i) for i in np.argwhere(bad)[0])
@@ -194,11 +210,14 @@ def _check_time_order(state: ModelState, history: History) -> None:
                          "a previous step: the persistence filter needs observations in time order")
     if state.reference is None:
         return
-    # The offsets exactly as the kernel will see them (float64 shift, one rounding to float32).
-    times = (obs.feature_times.astype(np.float64) + (history.origin - state.reference)).astype(
-        np.float32)
-    mask = obs.feature_mask
-    first = np.where(mask.any(axis=1), np.where(mask, times, np.inf).min(axis=1), np.inf)
+    # Each row's first valid time (the earliest, as times do not decrease), as the kernel will see
+    # it: float64 shift, one rounding to float32.
+    observed = obs.mask.any(axis=1)
+    first = obs.times[np.arange(len(obs.mask)), np.argmax(obs.mask, axis=1)]
+    first = np.where(observed, (first.astype(np.float64) + (history.origin - state.reference))
+                     .astype(np.float32), np.inf)
+    if obs.group is not None:
+        first = first[obs.group]
     latest = np.asarray(state.stats.latest)[: state.num_features]
     bad = np.flatnonzero(first < latest)  # NaN (not started) compares False
     if bad.size:
