@@ -5,4 +5,4 @@ Run them with `python -m benchmarks` or `tempjax bench`. Each module `bench_<nam
 """
 
 # Benchmark modules, by the name `tempjax bench NAME` takes.
-BENCHMARKS = ["counting", "fremen", "persistence", "periodic"]
+BENCHMARKS = ["counting", "fremen", "persistence", "periodic", "strategies", "heading", "repeat"]

@@ -156,19 +156,34 @@ def repeat_step(model: TemporalModel, state: ModelState, strategy, visits: Visit
                                     prepared.strategy, prepared.groups, state.stats, one,
                                     jnp.int32(index), prepared.key)
     return (ModelState(stats, prepared.reference, state.num_features),
-            _unpad(outcome, visits, leading=False))
+            _unpad(outcome, visits, leading=0))
 
 
 def replay(model: TemporalModel, state: ModelState, strategy, visits: Visits, key=None,
-           settings: RepeatSettings = RepeatSettings()) -> tuple[ModelState, Outcome]:
+           settings: RepeatSettings = RepeatSettings()):
     """Every traversal of `visits` in order, learning from each, as one compiled `lax.scan`;
-    returns the final state and the Outcomes stacked over traversals ([V, ...])."""
+    returns the final state and the Outcomes stacked over traversals ([V, ...]).
+
+    strategy: a Strategy or spec ('n_best:500'), or a list of them: then every one is replayed
+    from `state` in the same compiled call (vmapped), and the result is a list of final states
+    and Outcomes with a leading [C] axis (configuration, traversal, ...).
+    """
+    many = isinstance(strategy, (list, tuple))
+    if many:
+        strategy = strategies.stack(strategies.parse(item) if isinstance(item, str) else item
+                                    for item in strategy)
     prepared = _prepare(model, state, strategy, visits, key, settings)
-    stats, outcome = _replay_compiled(model.kernel, prepared.settings, prepared.num_maps,
-                                      prepared.strategy, prepared.groups, state.stats,
-                                      prepared.visits, prepared.key)
-    return (ModelState(stats, prepared.reference, state.num_features),
-            _unpad(outcome, visits, leading=True))
+    compiled = _replay_many_compiled if many else _replay_compiled
+    stats, outcome = compiled(model.kernel, prepared.settings, prepared.num_maps,
+                              prepared.strategy, prepared.groups, state.stats, prepared.visits,
+                              prepared.key)
+    outcome = _unpad(outcome, visits, leading=2 if many else 1)
+    if not many:
+        return ModelState(stats, prepared.reference, state.num_features), outcome
+    finals = [ModelState(jax.tree_util.tree_map(lambda leaf: leaf[index], stats),
+                         prepared.reference, state.num_features)
+              for index in range(len(strategy.code))]
+    return finals, outcome
 
 
 # -- the compiled step ------------------------------------------------------------------------
@@ -220,8 +235,7 @@ def _step_compiled(kernel, settings, num_maps, strategy, groups, stats, visit, i
                 jax.random.fold_in(key, index))
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2))
-def _replay_compiled(kernel, settings, num_maps, strategy, groups, stats, visits, key):
+def _replay(kernel, settings, num_maps, strategy, groups, stats, visits, key):
     def one(stats, visit_and_index):
         visit, index = visit_and_index
         return step(kernel, settings, num_maps, strategy, groups, stats, visit,
@@ -229,6 +243,13 @@ def _replay_compiled(kernel, settings, num_maps, strategy, groups, stats, visits
 
     indices = jnp.arange(len(visits.at), dtype=jnp.int32)
     return lax.scan(one, stats, (visits, indices))
+
+
+_replay_compiled = jax.jit(_replay, static_argnums=(0, 1, 2))
+_replay_many_compiled = jax.jit(
+    lambda kernel, settings, num_maps, strategy, groups, stats, visits, key: jax.vmap(
+        lambda one: _replay(kernel, settings, num_maps, one, groups, stats, visits, key))(
+        strategy), static_argnums=(0, 1, 2))
 
 
 # -- host side ------------------------------------------------------------------------------------
@@ -261,7 +282,7 @@ def _prepare(model, state, strategy, visits, key, settings) -> _Prepared:
         raise TypeError(f"strategy must be a tempjax.strategies.Strategy or a spec such as "
                         f"'n_best:500', got {strategy!r}")
     if key is None:
-        if strategy.kind == "monte_carlo":
+        if (np.asarray(strategy.code) == strategies.KINDS.index("monte_carlo")).any():
             raise ValueError("the monte_carlo strategy needs key= (a jax.random key)")
         key = jax.random.key(0)
     settings = settings.checked()
@@ -284,9 +305,10 @@ def _prepare(model, state, strategy, visits, key, settings) -> _Prepared:
     return _Prepared(settings, strategy, reference, num_maps, jnp.asarray(groups), device, key)
 
 
-def _unpad(outcome: Outcome, visits: Visits, leading: bool) -> Outcome:
+def _unpad(outcome: Outcome, visits: Visits, leading: int) -> Outcome:
+    """The real features and maps of an Outcome with `leading` batch axes."""
     features, maps = visits.num_features, visits.num_maps
-    cut = (slice(None),) if leading else ()
+    cut = (slice(None),) * leading
 
     def per_feature(array):
         return array[cut + (slice(features),)]

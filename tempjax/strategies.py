@@ -12,7 +12,8 @@ only when some map needs it.
 
 On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
 [0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
-counts as the lowest score.
+counts as the lowest score. Subnormal float32 scores (below 1.2e-38 in magnitude) count as 0, as
+XLA flushes them on the CPU.
 """
 from __future__ import annotations
 
@@ -32,6 +33,8 @@ KINDS = ("all", "n_best", "quantile", "monte_carlo")
 
 # Monte-Carlo weight of a map's lowest score, so that every feature can be drawn.
 DEFAULT_EPS = 1e-6
+# Strategy parameters are float32; n beyond this (more than any map holds) means "all".
+_LARGEST_COUNT = 1 << 24
 
 
 # -- the strategies -------------------------------------------------------------------------------
@@ -88,12 +91,43 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
 def _n_best(scores, n, groups, num_groups):
     segments = _segments(scores.shape, groups, num_groups)
     want = jnp.minimum(n[:, None], segments.sizes)
-    return _top(_keys(scores), segments, want).reshape(scores.shape)
+    return _keep(_keys(scores), segments, want, ties=False).reshape(scores.shape)
 
 
 @partial(jax.jit, static_argnums=3)
 def _quantile(scores, p, groups, num_groups):
     segments = _segments(scores.shape, groups, num_groups)
+    want = _quantile_want(scores, p, segments)
+    return _keep(_keys(scores), segments, want, ties=True).reshape(scores.shape)
+
+
+@partial(jax.jit, static_argnums=(4, 5))
+def _monte_carlo(scores, n, key, groups, num_groups, eps):
+    segments = _segments(scores.shape, groups, num_groups)
+    want = jnp.minimum(n[:, None], segments.sizes)
+    keys = _keys(_perturbed(scores, key, segments, eps))
+    return _keep(keys, segments, want, ties=False).reshape(scores.shape)
+
+
+def _any(code, parameter, key, scores, groups, num_groups: int, eps: float):
+    """Any strategy with its kind as data (`KINDS.index(kind)`, may be traced): one compiled
+    function serves them all, and a batch of strategies vmaps. scores [R, F], groups as above."""
+    segments = _segments(scores.shape, groups, num_groups)
+    is_quantile, is_monte_carlo = code == KINDS.index("quantile"), code == KINDS.index(
+        "monte_carlo")
+    values = lax.cond(is_monte_carlo, lambda: _perturbed(scores, key, segments, eps),
+                      lambda: scores.reshape(-1).astype(jnp.float32))
+    count = jnp.clip(jnp.round(parameter), 0, _LARGEST_COUNT).astype(jnp.int32)
+    want = jnp.where(code == KINDS.index("all"), segments.sizes,
+                     jnp.where(is_quantile, _quantile_want(scores, parameter[None], segments),
+                               jnp.minimum(count, segments.sizes)))
+    ties = (code == KINDS.index("all")) | is_quantile
+    return _keep(_keys(values), segments, want, ties).reshape(scores.shape)
+
+
+def _quantile_want(scores, p, segments: _Segments):
+    """[R, G] how many of each map's scores are >= its p-quantile's order statistic x_ceil(h)
+    (see `quantile`); p: [R]."""
     sizes = segments.sizes
     position = p[:, None] * jnp.maximum(sizes - 1, 0).astype(jnp.float32)
     nearest = jnp.round(position)
@@ -108,15 +142,12 @@ def _quantile(scores, p, groups, num_groups):
         lambda: jnp.zeros(sizes.shape, jnp.int32))
     rank = jnp.where(snapped, nearest,
                      jnp.where(minus_infinite > lowest, lowest, jnp.ceil(position)))
-    want = jnp.where(sizes > 0, sizes - rank.astype(jnp.int32), 0)
-    keys = _keys(scores)
-    threshold, _, _ = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
-    return (keys >= _per_feature(threshold, segments)).reshape(scores.shape)
+    return jnp.where(sizes > 0, sizes - rank.astype(jnp.int32), 0)
 
 
-@partial(jax.jit, static_argnums=(4, 5))
-def _monte_carlo(scores, n, key, groups, num_groups, eps):
-    segments = _segments(scores.shape, groups, num_groups)
+def _perturbed(scores, key, segments: _Segments, eps: float):
+    """[R F] log(score - min of the map + eps) + Gumbel noise: its top n are a roulette-wheel
+    draw without replacement."""
     flat = scores.reshape(-1).astype(jnp.float32)
     finite = jnp.isfinite(flat)
     lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids, segments.count)
@@ -126,64 +157,75 @@ def _monte_carlo(scores, n, key, groups, num_groups, eps):
     # changes the draw of a feature.
     rows, width = scores.shape
     noise = jax.random.gumbel(key, (rows, bucket(width)), jnp.float32)[:, :width]
-    perturbed = jnp.log(weights) + noise.reshape(-1)
-    want = jnp.minimum(n[:, None], segments.sizes)
-    return _top(_keys(perturbed), segments, want).reshape(scores.shape)
+    return jnp.log(weights) + noise.reshape(-1)
 
 
 # -- strategies as values ---------------------------------------------------------------------------
 
 @jax.tree_util.register_pytree_node_class
 class Strategy:
-    """A strategy with its parameters, for compiled code: `kind` is static, `parameter` (n or p) a
-    traced array, so every n (or p) of a kind shares one compiled function.
+    """A strategy as data, for compiled code: `code` (its kind's index in `KINDS`) and `parameter`
+    (n or p, float32) are arrays, so one compiled function serves every strategy, and strategies
+    stacked with `stack` vmap. Build one with `strategy(kind, parameter)` or `parse(text)`.
 
     `select(scores, groups, num_groups, key)` applies it; `key` is used by 'monte_carlo' only.
     """
 
-    def __init__(self, kind: str, parameter=0.0, eps: float = DEFAULT_EPS):
-        self.kind = kind
+    def __init__(self, code, parameter, eps: float = DEFAULT_EPS):
+        self.code = code
         self.parameter = parameter
         self.eps = eps
 
     def tree_flatten(self):
-        return (self.parameter,), (self.kind, self.eps)
+        return (self.code, self.parameter), self.eps
 
     @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(aux[0], children[0], aux[1])
+    def tree_unflatten(cls, eps, children):
+        return cls(*children, eps)
+
+    @property
+    def kind(self) -> str:
+        """The kind's name (of a concrete, single strategy)."""
+        return KINDS[int(np.asarray(self.code))]
 
     def select(self, scores, groups=None, num_groups=None, key=None) -> jax.Array:
-        if self.kind == "all":
-            return all(scores, groups, num_groups)
-        if self.kind == "n_best":
-            return n_best(scores, self.parameter, groups, num_groups)
-        if self.kind == "quantile":
-            return quantile(scores, self.parameter, groups, num_groups)
+        """The mask of the shape of `scores` [..., F] (groups and num_groups as in `n_best`)."""
         if key is None:
-            raise ValueError("the monte_carlo strategy needs a random key")
-        return monte_carlo(scores, self.parameter, key, groups, num_groups, self.eps)
+            if not _concrete(self.code) or np.asarray(self.code).ndim or self.kind == (
+                    "monte_carlo"):
+                raise ValueError("the monte_carlo strategy needs a random key")
+            key = jax.random.key(0)  # drawn from only by monte_carlo
+        batch = _Batch.of(scores, groups, num_groups)
+        mask = _any_compiled(jnp.asarray(self.code, jnp.int32),
+                             jnp.asarray(self.parameter, jnp.float32), _random_key(key),
+                             batch.scores, batch.groups, batch.num_groups, self.eps)
+        return batch.restore(mask)
 
     @property
     def label(self) -> str:
         """'all', 'n_best(n=500)', 'quantile(p=0.5)', 'monte_carlo(n=500)'."""
-        if self.kind == "all":
+        kind = self.kind
+        if kind == "all":
             return "all"
-        name = "p" if self.kind == "quantile" else "n"
-        value = np.asarray(self.parameter)
-        text = f"{value.item():g}" if value.ndim == 0 else str(value.tolist())
-        return f"{self.kind}({name}={text})"
+        value = float(np.asarray(self.parameter))
+        return f"{kind}(p={value:g})" if kind == "quantile" else f"{kind}(n={value:.0f})"
 
     def __repr__(self) -> str:
+        if np.ndim(self.code) or not _concrete(self.code):
+            return f"Strategy(code={self.code!r}, parameter={self.parameter!r})"
         return f"Strategy({self.label})"
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, Strategy):
             return NotImplemented
-        return (self.kind, self.eps) == (other.kind, other.eps) and bool(
-            np.all(np.asarray(self.parameter) == np.asarray(other.parameter)))
+        return (self.eps == other.eps
+                and np.array_equal(np.asarray(self.code), np.asarray(other.code))
+                and np.array_equal(np.asarray(self.parameter), np.asarray(other.parameter)))
 
     __hash__ = None
+
+
+_any_compiled = jax.jit(_any, static_argnums=(5, 6))
 
 
 def strategy(kind: str, parameter=None, eps: float = DEFAULT_EPS) -> Strategy:
@@ -191,17 +233,34 @@ def strategy(kind: str, parameter=None, eps: float = DEFAULT_EPS) -> Strategy:
     strategy('monte_carlo', 500)."""
     if kind not in KINDS:
         raise ValueError(f"strategy must be one of {KINDS}, got {kind!r}")
+    code = np.int32(KINDS.index(kind))
     if kind == "all":
         if parameter is not None:
             raise ValueError(f"the 'all' strategy takes no parameter, got {parameter!r}")
-        return Strategy("all", np.float32(0.0))
+        return Strategy(code, np.float32(0.0))
     if parameter is None:
         raise ValueError(f"the {kind!r} strategy needs its parameter "
                          f"({'p' if kind == 'quantile' else 'n'})")
+    if np.ndim(parameter):
+        raise ValueError(f"the parameter of one strategy is a number, got {parameter!r}; "
+                         "combine strategies with stack()")
     if kind == "quantile":
-        return Strategy(kind, _probability_parameter("p", parameter, None))
+        value = np.float32(_probability_parameter("p", parameter, None))
+        return Strategy(code, value)
     eps = _checks.positive("eps", eps)
-    return Strategy(kind, _count_parameter("n", parameter, None), eps)
+    value = int(np.asarray(_count_parameter("n", parameter, None)))
+    return Strategy(code, np.float32(min(value, _LARGEST_COUNT)), eps)
+
+
+def stack(items) -> Strategy:
+    """Strategies [C] as one Strategy with arrays [C], e.g. to `jax.vmap` over configurations."""
+    items = list(items)
+    if not items or any(not isinstance(item, Strategy) for item in items):
+        raise TypeError("stack takes a non-empty sequence of Strategy values")
+    if len({item.eps for item in items}) > 1:
+        raise ValueError("stacked strategies must share eps")
+    return Strategy(np.array([item.code for item in items], np.int32),
+                    np.array([item.parameter for item in items], np.float32), items[0].eps)
 
 
 def parse(text: str) -> Strategy:
@@ -344,11 +403,13 @@ def _choose_bin(counts, remaining):
     return chosen, above, equal
 
 
-def _top(keys, segments: _Segments, want) -> jax.Array:
-    """[R F] bool: the `want` [R, G] largest keys of every segment, ties to the lower index."""
+def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
+    """[R F] bool: the `want` [R, G] largest keys of every segment; keys equal to a segment's
+    threshold are all kept where `ties` (a bool, may be traced), else the lower indices first."""
     threshold, remaining, equal = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
     threshold_f = _per_feature(threshold, segments)
-    tie = (keys == threshold_f) & (_per_feature(remaining, segments) > 0)
+    at_threshold = keys == threshold_f
+    tie = at_threshold & (_per_feature(remaining, segments) > 0)
 
     def lower_indices_first():
         # Among the ties of a segment, the `remaining` smallest positions in the row.
@@ -358,8 +419,9 @@ def _top(keys, segments: _Segments, want) -> jax.Array:
         cut, _, _ = _threshold(index_keys, segments, tie, remaining, index_bits)
         return tie & (index_keys >= _per_feature(cut, segments))
 
-    partial = jnp.any((equal > remaining) & (remaining > 0))
-    return (keys > threshold_f) | lax.cond(partial, lower_indices_first, lambda: tie)
+    partial = jnp.any((equal > remaining) & (remaining > 0)) & ~jnp.asarray(ties)
+    broken = lax.cond(partial, lower_indices_first, lambda: tie)
+    return (keys > threshold_f) | jnp.where(ties, at_threshold, broken)
 
 
 # -- validation ---------------------------------------------------------------------------------

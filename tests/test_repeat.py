@@ -101,6 +101,16 @@ def test_replay_is_the_steps_in_order_in_one_compiled_call(route):
     assert not [name for name in compiled if "replay" in name]
     other = repeat.replay(model, state, strategy, visits, key=jax.random.key(8))[1]
     assert (np.asarray(other.selected) != np.asarray(outcomes.selected)).any()
+    # Several configurations in one vmapped call: each as if replayed alone.
+    specs = ["all", "n_best:4", "quantile:0.5", strategy]
+    finals, batched = repeat.replay(model, state, specs, visits, key=key)
+    for index, spec in enumerate(specs):
+        alone_state, alone = repeat.replay(model, state, spec, visits, key=key)
+        np.testing.assert_array_equal(np.asarray(batched.labels[index]), np.asarray(alone.labels))
+        np.testing.assert_allclose(np.asarray(batched.metrics.shift[index]),
+                                   np.asarray(alone.metrics.shift), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(model.predict(finals[index], later)),
+                                   np.asarray(model.predict(alone_state, later)), atol=1e-5)
 
 
 def test_learning_from_the_truth_and_a_fresh_state(route):

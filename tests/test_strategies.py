@@ -49,7 +49,9 @@ def maps(draw, max_features=40, max_maps=6):
     num_groups = draw(st.integers(1, max_maps))
     groups = np.array(draw(st.lists(st.integers(0, num_groups - 1), min_size=size,
                                     max_size=size)))
-    values = st.one_of(st.integers(-3, 3).map(float), st.floats(-1e3, 1e3, width=32),
+    # Subnormal floats are excluded: XLA flushes them to 0 on the CPU (documented).
+    values = st.one_of(st.integers(-3, 3).map(float),
+                       st.floats(-1e3, 1e3, width=32, allow_subnormal=False),
                        st.just(-math.inf), st.just(0.0), st.just(-0.0))
     scores = np.array(draw(st.lists(values, min_size=size, max_size=size)), np.float32)
     return scores, groups, num_groups + draw(st.integers(0, 2))
@@ -212,21 +214,29 @@ def test_jit_with_traced_parameters_compiles_once():
         np.asarray(scores), 0.5, np.asarray(groups)))
 
 
-def test_strategy_values_share_one_compilation_per_kind():
-    scores = jnp.asarray(np.random.default_rng(5).normal(size=50).astype(np.float32))
+def test_strategy_values_are_the_strategies_and_share_one_compilation():
+    rng = np.random.default_rng(5)
+    scores = jnp.asarray(rng.integers(0, 4, 50).astype(np.float32))  # many ties
     groups = jnp.asarray(np.arange(50) % 4, jnp.int32)
-    run = jax.jit(lambda strategy, s: strategy.select(s, groups, 4, jax.random.key(0)))
+    key = jax.random.key(3)
+    specs = {"all": S.all(scores, groups, 4), "n_best:3": S.n_best(scores, 3, groups, 4),
+             "quantile:0.25": S.quantile(scores, 0.25, groups, 4),
+             "monte_carlo:5": S.monte_carlo(scores, 5, key, groups, 4)}
+    run = jax.jit(lambda strategy, s: strategy.select(s, groups, 4, key))
     run(S.strategy("n_best", 2), scores)
     with compiled_functions() as compiled:
-        for n in (3, 7):
-            keep = np.asarray(run(S.strategy("n_best", n), scores))
-            np.testing.assert_array_equal(np.bincount(np.asarray(groups)[keep], minlength=4),
-                                          [n] * 4)
-    assert compiled == []
+        for spec, expected in specs.items():
+            np.testing.assert_array_equal(np.asarray(run(S.parse(spec), scores)),
+                                          np.asarray(expected))
+    assert compiled == []  # every kind and parameter: the one compiled function
+    batch = S.stack([S.parse(spec) for spec in specs])
+    masks = jax.vmap(lambda strategy: strategy.select(scores, groups, 4, key))(batch)
+    for mask, expected in zip(np.asarray(masks), specs.values()):
+        np.testing.assert_array_equal(mask, np.asarray(expected))
     assert S.parse("n_best:500") == S.strategy("n_best", 500)
     assert S.parse("quantile:0.25").label == "quantile(p=0.25)"
     assert S.parse("monte_carlo:7").label == "monte_carlo(n=7)"
-    assert S.parse("all").select(scores).all()
+    assert np.asarray(S.parse("all").select(scores)).all()
     with pytest.raises(ValueError, match="random key"):
         S.strategy("monte_carlo", 3).select(scores)
 

@@ -1,4 +1,5 @@
-"""tempjax demo: simulate a route, fit every model on the first weeks, score the later visits.
+"""tempjax demo: simulate a route, fit every model on the first weeks, score the later visits,
+then repeat the later traversals with every model x selection strategy.
 
 The demo is a list of tables (`TABLES`), each a function of one `Experiment` (the route, the
 train/test split and every model's scores at the later visits); models are listed in `MODELS`.
@@ -11,11 +12,14 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from .. import _checks, evaluation, models
+import jax
+
+from .. import _checks, evaluation, models, strategies
 from .._progress import progress
 from ..datasets.simulate import DAY, SimulatedRoute
 from ..history import History
 from ..models import TemporalModel, fit
+from ..repeat import Visits, replay
 from .simulate import add_route_arguments, describe, route_from_args
 
 
@@ -33,6 +37,8 @@ MODELS = [
     DemoModel("sum", models.sum),
     DemoModel("weighted_sum(w=2)", lambda: models.weighted_sum(2.0)),
     DemoModel("sliding_average(tau=43200)", lambda: models.sliding_average(43200.0)),
+    DemoModel("fremen(order=2)", lambda: models.fremen(order=2), probabilistic=True),
+    DemoModel("persistence", models.persistence),
 ]
 
 
@@ -45,6 +51,7 @@ class Experiment(NamedTuple):
         map visits; a traversal takes minutes).
     outcomes: [F, Q] bool, matched correctly then. mask: [F, Q] bool, the feature's map was visited.
     scores: {label: [F, Q] numpy}. seconds: {label: fit and predict seconds, compilation included}.
+    show_progress: whether the tables' long work shows a progress bar.
     """
 
     route: SimulatedRoute
@@ -58,6 +65,7 @@ class Experiment(NamedTuple):
     mask: np.ndarray
     scores: dict
     seconds: dict
+    show_progress: bool = True
 
 
 class Table(NamedTuple):
@@ -118,7 +126,7 @@ def prepare(route: SimulatedRoute, train_days: int, entries=MODELS,
         scores[entry.label] = np.asarray(model.predict(fit(model, train), query_times))
         seconds[entry.label] = time.perf_counter() - started
     return Experiment(route, list(entries), train_days, split_time, train, test_columns,
-                      query_times, outcomes, mask, scores, seconds)
+                      query_times, outcomes, mask, scores, seconds, show_progress)
 
 
 def model_table(experiment: Experiment) -> Table:
@@ -171,4 +179,82 @@ def format_table(table: Table) -> str:
                       *([""] + notes if notes else [])])
 
 
-TABLES = [model_table]
+# The strategy parameters of the thesis tables; N is for its maps of about 2000 features.
+THESIS_N = (250, 500, 1000)
+THESIS_MAP_SIZE = 2000
+QUANTILES = (0.25, 0.5, 0.75)
+
+
+def scaled_n(map_size: float) -> list[int]:
+    """The thesis' N best / Monte-Carlo N scaled to maps of `map_size` features (N = 1000 keeps
+    half of a map)."""
+    return [max(1, round(n * map_size / THESIS_MAP_SIZE)) for n in THESIS_N]
+
+
+def test_visits(experiment: Experiment) -> Visits:
+    """The later traversals as the matcher saw them, with the simulated true shifts."""
+    history, columns = experiment.route.history, experiment.test_columns
+    return Visits(history.visit_times[:, columns].T, (history.states[:, columns] != 0).T,
+                  experiment.route.dx[:, columns].T, history.feature_map,
+                  visited=history.visit_mask[:, columns].T,
+                  expected=experiment.route.shifts[:, columns].T, at=experiment.query_times)
+
+
+def navigation_table(experiment: Experiment) -> Table:
+    """Repeat the later traversals with every model x strategy x parameter (each model fitted on
+    the first days and learning from its own votes as it drives) and the unfiltered baseline:
+    the thesis-table columns against the simulated true shifts."""
+    visits = test_visits(experiment)
+    map_size = float(np.mean(np.bincount(visits.feature_map, minlength=visits.num_maps)))
+    counts = scaled_n(map_size)
+    kinds = [("n_best", value) for value in counts] + [("quantile", p) for p in QUANTILES] + [
+        ("monte_carlo", value) for value in counts]
+    configurations = [strategies.strategy(kind, value) for kind, value in kinds]
+    key = jax.random.key(experiment.route.settings["seed"])
+    # The baseline, then each model's configurations in one vmapped replay.
+    runs = [(experiment.entries[0], [strategies.strategy("all")])]
+    runs += [(entry, configurations) for entry in experiment.entries[1:]]
+    rows, results = [], []
+    for entry, chosen in progress(runs, desc="repeat the route", enabled=experiment.show_progress):
+        model = entry.build()
+        outcome = replay(model, fit(model, experiment.train), chosen, visits, key=key)[1]
+        for index, strategy in enumerate(chosen):
+            metrics = type(outcome.metrics)(*(array[index] for array in outcome.metrics))
+            result = evaluation.navigation.summary(metrics)
+            results.append(result)
+            rows.append([f"{entry.label} {_strategy_label(strategy, counts)}",
+                         f"{result['n_correct']:.1f}", f"{result['n_matched']:.1f}",
+                         f"{result['r_ci']:.2f}", f"{result['r_ca']:.3f}",
+                         f"{result['mean_deviation']:.2f}", f"{result['median_deviation']:.2f}"])
+    best = min(range(1, len(results)), key=lambda i: results[i]["mean_deviation"],
+               default=None)
+    notes = [f"{len(visits)} traversals x {visits.num_maps} local maps of {map_size:.0f} features; "
+             f"N best and Monte-Carlo N of the thesis (250, 500, 1000 for maps of about "
+             f"{THESIS_MAP_SIZE} features) scaled to {', '.join(map(str, counts))}. Per map visit: "
+             "correctly matched and matched selected features, r_c/i = correct / (incorrect + 1), "
+             "r_c/a = correct / matched (0 without matches), heading deviation |true - voted "
+             "shift| (px); means over the map visits."]
+    if best is not None:
+        baseline = results[0]
+        notes.append(f"Best temporal configuration by mean heading deviation: {rows[best][0]} "
+                     f"(r_c/a {results[best]['r_ca']:.3f}, mean deviation "
+                     f"{results[best]['mean_deviation']:.2f} px; baseline {baseline['r_ca']:.3f}, "
+                     f"{baseline['mean_deviation']:.2f} px).")
+    return Table(
+        title=(f"Repeating the last {len(visits)} traversals with temporally local maps "
+               "(selected features vote the heading; every matched feature is learned from)"),
+        header=["configuration", "correctly matched", "matched", "r_c/i", "r_c/a",
+                "mean deviation", "median deviation"],
+        rows=rows, notes=tuple(notes))
+
+
+def _strategy_label(strategy, counts) -> str:
+    """'n_best(500->25)': the thesis' N and the scaled n."""
+    if strategy.kind not in ("n_best", "monte_carlo"):
+        return strategy.label
+    value = int(np.asarray(strategy.parameter))
+    thesis = f"{THESIS_N[counts.index(value)]}->" if value in counts else ""
+    return f"{strategy.kind}({thesis}{value})"
+
+
+TABLES = [model_table, navigation_table]
