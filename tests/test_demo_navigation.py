@@ -19,7 +19,7 @@ def test_navigation_table_rows_are_replays_of_the_route():
                            for n, c in zip(demo.THESIS_N, counts)]
     assert labels[4] == f"{entries[1].label} quantile(p=0.25)"
     assert labels[-1] == f"{entries[1].label} monte_carlo(1000->20)"
-    visits = demo.test_visits(experiment)
+    visits = demo.later_visits(experiment)
     assert len(visits) == len(experiment.test_columns)
     model = entries[1].build()
     _, outcome = tj.replay(model, tj.fit(model, experiment.train),

@@ -179,7 +179,8 @@ def format_table(table: Table) -> str:
                       *([""] + notes if notes else [])])
 
 
-# The strategy parameters of the thesis tables; N is for its maps of about 2000 features.
+# The strategy parameters of the thesis tables; its N are scaled to the demo's maps as if meant
+# for maps of THESIS_MAP_SIZE features (so that N = 1000 keeps half a map).
 THESIS_N = (250, 500, 1000)
 THESIS_MAP_SIZE = 2000
 QUANTILES = (0.25, 0.5, 0.75)
@@ -191,7 +192,7 @@ def scaled_n(map_size: float) -> list[int]:
     return [max(1, round(n * map_size / THESIS_MAP_SIZE)) for n in THESIS_N]
 
 
-def test_visits(experiment: Experiment) -> Visits:
+def later_visits(experiment: Experiment) -> Visits:
     """The later traversals as the matcher saw them, with the simulated true shifts."""
     history, columns = experiment.route.history, experiment.test_columns
     return Visits(history.visit_times[:, columns].T, (history.states[:, columns] != 0).T,
@@ -204,7 +205,7 @@ def navigation_table(experiment: Experiment) -> Table:
     """Repeat the later traversals with every model x strategy x parameter (each model fitted on
     the first days and learning from its own votes as it drives) and the unfiltered baseline:
     the thesis-table columns against the simulated true shifts."""
-    visits = test_visits(experiment)
+    visits = later_visits(experiment)
     map_size = float(np.mean(np.bincount(visits.feature_map, minlength=visits.num_maps)))
     counts = scaled_n(map_size)
     kinds = [("n_best", value) for value in counts] + [("quantile", p) for p in QUANTILES] + [
@@ -229,8 +230,8 @@ def navigation_table(experiment: Experiment) -> Table:
     best = min(range(1, len(results)), key=lambda i: results[i]["mean_deviation"],
                default=None)
     notes = [f"{len(visits)} traversals x {visits.num_maps} local maps of {map_size:.0f} features; "
-             f"N best and Monte-Carlo N of the thesis (250, 500, 1000 for maps of about "
-             f"{THESIS_MAP_SIZE} features) scaled to {', '.join(map(str, counts))}. Per map visit: "
+             f"N best and Monte-Carlo N of the thesis (250, 500, 1000) scaled to these maps as "
+             f"if meant for maps of {THESIS_MAP_SIZE} features: {', '.join(map(str, counts))}. Per map visit: "
              "correctly matched and matched selected features, r_c/i = correct / (incorrect + 1), "
              "r_c/a = correct / matched (0 without matches), heading deviation |true - voted "
              "shift| (px); means over the map visits."]
