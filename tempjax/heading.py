@@ -69,7 +69,7 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
     # similar size share one compilation.
     shape = dx.shape
     count, width = int(np.prod(shape[:-1], dtype=np.int64)), shape[-1]
-    padding = ((0, bucket(count, minimum=1) - count), (0, bucket(width) - width))
+    padding = ((0, _row_bucket(count) - count), (0, bucket(width) - width))
     padded_dx = jnp.pad(dx.reshape(count, width), padding)
     padded_mask = jnp.pad(mask.reshape(count, width), padding)
     padded_rows = rows if rows.groups is None else Rows(jnp.pad(rows.groups, padding[1]),
@@ -172,6 +172,12 @@ def vote(dx: jax.Array, mask: jax.Array, rows: Rows, settings: VoteSettings) -> 
 
 
 _vote_compiled = jax.jit(vote, static_argnums=3)
+
+
+def _row_bucket(rows: int) -> int:
+    """Padded number of maps: a power of two up to 1024, then a multiple of 1024 (under 10% of
+    padding where the data is large)."""
+    return bucket(rows, minimum=1) if rows <= 1024 else -(-rows // 1024) * 1024
 
 
 def correct_matches(dx, mask, expected, rows: Rows, tolerance: float) -> jax.Array:
