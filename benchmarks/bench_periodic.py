@@ -3,7 +3,7 @@
 Histories: event layout, F features x 128 observations at random unix-second times over four weeks;
 feature f has logit p(t) = -0.5 + 2 cos(2 pi t / P_f + phase_f), P_f drawn from 12 h, 24 h, 26.3 h
 and 168 h, states +1 / 0 drawn from p. Model: `tj.models.periodic(order=2)` (its defaults: at most
-300 Adam steps with the early stop, 8 Newton steps).
+150 Adam steps with the early stop, 8 Newton steps).
 
 - `fit`: `tj.fit(model, history)`, what a user calls (host wrapper included).
 - `kernel`: `model.kernel.update` compiled, on device arrays.

@@ -176,3 +176,17 @@ def test_bad_init_options_raise():
         model.init(2, initialization_time=[0.0, np.nan])
     with pytest.raises(TypeError, match="takes no options"):
         tj.models.sum().init(2, initialization_time=0.0)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"P_M": 1.5}, r"P_M = 1.5 must be in \[0, 1\]"),
+    ({"P_F": [0.1, -0.2]}, r"P_F\[1\] = -0.2 must be in \[0, 1\]"),
+    ({"lambda_l": 1e-3, "lambda_u": 1e-3}, "lambda_l = 0.001 must be < lambda_u = 0.001"),
+    ({"lambda_l": [1e-6, 2e-3], "lambda_u": 1e-3}, r"lambda_l\[1\] = 0.002 must be < lambda_u"),
+    ({"lambda_l": 0.0}, "lambda_l = 0.0 must be finite and > 0"),
+    ({"lambda_u": -1.0}, "lambda_u = -1.0 must be finite and > 0"),
+])
+def test_bad_parameters_name_the_value(params, message):
+    with pytest.raises(ValueError, match=message):
+        tj.models.persistence(**{"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2, "P_F": 0.05,
+                                 **params})

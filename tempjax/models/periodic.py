@@ -72,7 +72,7 @@ class PeriodicStats(NamedTuple):
     frequencies: jax.Array
 
 
-def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int = 300,
+def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int = 150,
              learning_rate: float = 0.05, tolerance: float = 1e-6, check_every: int = 25,
              newton_steps: int = 8, max_period: int = 604800) -> TemporalModel:
     """Logistic periodic model fitted by gradient descent; predict gives P(state == +1 at t) [F].
@@ -302,6 +302,20 @@ def _fit_features(times, hits, count, groups, settings: _Settings, spectrum: Ker
                      "theta": grad_theta}
         return objective, gradients
 
+    params = _adam(objective_and_gradients, params, len(count), settings)
+    # A frequency the data cannot tell from its FreMEn candidate (their phases part by less than
+    # 2 pi over the span, i.e. |theta - theta_grid| < pi) goes back to the candidate.
+    theta = params["theta"]
+    theta = jnp.where(jnp.abs(theta - theta_grid) < math.pi, theta_grid, theta)
+    frequencies = theta / half_span[:, None]
+    intercept, coefficients = _newton(params["intercept"], params["coefficients"], frequencies,
+                                      centred, x, weight, settings)
+    return centre, intercept, coefficients, frequencies
+
+
+def _adam(objective_and_gradients, params, features: int, settings: _Settings):
+    """At most `settings.steps` Adam steps (cosine-decayed), stopped once no feature's objective
+    fell by more than `tolerance` (relative) over the last `check_every` steps."""
     optimizer = optax.adam(optax.cosine_decay_schedule(settings.learning_rate,
                                                        max(settings.steps, 1)))
 
@@ -321,15 +335,8 @@ def _fit_features(times, hits, count, groups, settings: _Settings, spectrum: Ker
         return step + 1, params, opt_state, checkpoint, done
 
     carry = (jnp.int32(0), params, optimizer.init(params),
-             jnp.full(len(count), jnp.inf, jnp.float32), jnp.bool_(False))
-    _, params, _, _, _ = jax.lax.while_loop(keep_going, adam_step, carry)
-
-    theta = params["theta"]
-    theta = jnp.where(jnp.abs(theta - theta_grid) < math.pi, theta_grid, theta)
-    frequencies = theta / half_span[:, None]
-    intercept, coefficients = _newton(params["intercept"], params["coefficients"], frequencies,
-                                      centred, x, weight, settings)
-    return centre, intercept, coefficients, frequencies
+             jnp.full(features, jnp.inf, jnp.float32), jnp.bool_(False))
+    return jax.lax.while_loop(keep_going, adam_step, carry)[1]
 
 
 def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kernel: Kernel):

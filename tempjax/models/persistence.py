@@ -107,8 +107,8 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
     bad = np.flatnonzero(low >= high)
     if bad.size:
         index = "" if low.ndim == 0 else f"[{bad[0]}]"
-        raise ValueError(f"lambda_l{index} = {low.flat[bad[0]]!r} must be < lambda_u{index} = "
-                         f"{high.flat[bad[0]]!r}")
+        raise ValueError(f"lambda_l{index} = {float(low.flat[bad[0]])!r} must be < "
+                         f"lambda_u{index} = {float(high.flat[bad[0]])!r}")
     num_parameters = next(iter(lengths.values()), None)
     with np.errstate(divide="ignore"):
         per_feature = {
