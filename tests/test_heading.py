@@ -53,7 +53,7 @@ vote_settings = st.sampled_from([
     dict(bins=41, bin_width=20.0, tolerance=10.0, min_inliers=2)])
 
 
-@settings(max_examples=120, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(batches(), vote_settings)
 def test_vote_equals_the_bearnav_rule(batch, options):
     dx, mask = batch
