@@ -1,8 +1,9 @@
 """FreMEn fit, predict and update against a vectorised numpy implementation of the same formula.
 
 Cases per layout and size (features x 128 observations, 84 periods, order 2, 100 prediction times):
-fit (tj.fit), predict (100 times), update (one more visit folded into the fitted state) and
-fit+predict. numpy computes the same sums in float64: per observation phasors (event layout) or
+fit (tj.fit), predict (100 times), update (one more visit folded into the fitted state),
+fit+predict (tj.fit then model.predict) and fit_predict (tj.models.fremen_fit_predict, which never
+forms the [F, K] statistics). numpy computes the same sums in float64: per observation phasors (event layout) or
 per map phasors gathered for every feature (map layout), in blocks of features; it is timed on at
 most `NUMPY_FEATURES` features and scaled linearly (its cost is linear in the number of features).
 
@@ -92,6 +93,12 @@ def run(sizes, repeats) -> list[Row]:
             numpy_both = [fit + predict for fit, predict in zip(numpy_fit, numpy_predict_runs)]
             rows.append(_row(f"fit+predict/{layout}", features, STEPS, both_compile, both_runs,
                              numpy_both, scale, {**note, "queries": QUERIES}))
+
+            lean_compile, lean_runs = time_jax(
+                lambda: tj.models.fremen_fit_predict(model, history, queries), repeats=repeats)
+            rows.append(_row(f"fit_predict/{layout}", features, STEPS, lean_compile, lean_runs,
+                             numpy_both, scale, {**note, "queries": QUERIES,
+                                                 "path": "tj.models.fremen_fit_predict"}))
             del state, history
         if features == max(sizes):
             rows.append(memory_row(features))
@@ -147,14 +154,18 @@ def _add(sums, more):
 
 
 def _subset(history: tj.History, features: int) -> tj.History:
+    """About `features` features for numpy to time; in the map layout the features of the first
+    maps, so that features per map (and the per-map share of the work) stay as in the full route."""
     obs = history.observations()
     if features == history.num_features:
         return history
     if obs.group is None:
         return tj.History(obs.states[:features], obs.times[:features], obs.mask[:features],
                           history.origin)
-    return tj.History(obs.states[:features], obs.times, obs.mask, history.origin,
-                      obs.group[:features])
+    maps = max(1, round(history.num_maps * features / history.num_features))
+    chosen = obs.group < maps
+    return tj.History(obs.states[chosen], obs.times[:maps], obs.mask[:maps], history.origin,
+                      obs.group[chosen])
 
 
 # -- peak memory --------------------------------------------------------------------------------

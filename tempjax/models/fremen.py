@@ -136,7 +136,7 @@ def fremen_components(model: TemporalModel, fitted) -> FremenComponents:
         obs = device_observations(fitted, bucket(fitted.num_features), fitted.origin)
         kept = engine.fit_compiled(obs)
         return engine.describe(kept, fitted.origin, fitted.num_features)
-    _check_state(fitted)
+    _check_state(fitted, "fitted", " or a History")
     return engine.describe(engine.components_compiled(fitted.stats), fitted.reference,
                            fitted.num_features)
 
@@ -568,9 +568,10 @@ def _clip(clip):
     return (low, high)
 
 
-def _check_state(state) -> None:
+def _check_state(state, name: str = "state", alternative: str = "") -> None:
     if not isinstance(state, ModelState):
-        raise TypeError(f"state must be a ModelState of a FreMEn model, got {type(state).__name__}")
+        raise TypeError(f"{name} must be a ModelState of a FreMEn model{alternative}, got "
+                        f"{type(state).__name__}")
 
 
 def _best_order(errors: np.ndarray) -> np.ndarray:
