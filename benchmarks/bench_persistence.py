@@ -7,9 +7,10 @@ weeks, states -1/0/+1 at random (detected = +1), one parameter set for all featu
 - `fit+predict`: `tj.fit(model, history)` then `model.predict(state, t)` (one time), what a user
   calls: validation (including the time-order check), padding and transfers included.
 - `kernel`: `model.kernel.update` + `model.kernel.predict` compiled together on device arrays.
-- numpy: the same recursion, vectorised over the features with a loop over the 128 steps, in
-  float64, with the same log E1 (series for x <= 1, the Abramowitz-Stegun rational form above);
-  timed on at most `NUMPY_FEATURES` features and scaled linearly (its cost is linear in F).
+- numpy: the same (log-ratio) recursion, vectorised over the features with a loop over the 128
+  steps, in float64, with the same log E1 (series for x <= 1, the Abramowitz-Stegun rational form
+  above; float64 keeps enough digits in the difference of log S values that it needs no Simpson
+  rule for short intervals); timed on at most `NUMPY_FEATURES` features and scaled linearly.
 
 The candidates of a size run interleaved (one call each per round); figures are medians. The
 posteriors are checked against numpy's (1e-4).
@@ -72,24 +73,21 @@ def numpy_log_survival(elapsed, lambda_l, lambda_u):
 
 
 def numpy_filter(times, states, query):
-    """Posterior at `query` of every feature: Rosen's recursion in log space, float64."""
+    """Posterior at `query` of every feature: the same log-ratio recursion, in float64."""
     lambda_l, lambda_u = PARAMETERS["lambda_l"], PARAMETERS["lambda_u"]
     p_m, p_f = PARAMETERS["P_M"], PARAMETERS["P_F"]
+    hit_ratio, miss_ratio = math.log(p_f) - math.log1p(-p_m), math.log1p(-p_f) - math.log(p_m)
     start = times[:, 0].astype(np.float64)
     log_s = np.zeros(len(times))
-    log_likelihood = np.zeros(len(times))
-    log_lower = np.full(len(times), -np.inf)
+    log_ratio = np.full(len(times), -np.inf)
     for step in range(times.shape[1]):
-        hit = states[:, step] == 1
         log_now = numpy_log_survival(times[:, step] - start, lambda_l, lambda_u)
         vanished = log_s + numpy_log1mexp(log_now - log_s)
-        log_lower = (np.where(hit, math.log(p_f), math.log1p(-p_f))
-                     + np.logaddexp(log_lower, log_likelihood + vanished))
-        log_likelihood = log_likelihood + np.where(hit, math.log1p(-p_m), math.log(p_m))
+        log_ratio = (np.where(states[:, step] == 1, hit_ratio, miss_ratio)
+                     + np.logaddexp(log_ratio, vanished))
         log_s = log_now
-    log_evidence = np.logaddexp(log_lower, log_likelihood + log_s)
     log_query = numpy_log_survival(query - start, lambda_l, lambda_u)
-    return np.exp(log_likelihood + log_query - log_evidence)
+    return np.exp(log_query - np.logaddexp(log_ratio, log_s))
 
 
 def run(sizes, repeats) -> list[Row]:

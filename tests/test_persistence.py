@@ -88,6 +88,24 @@ def test_survives_where_the_prior_underflows():
     assert posterior[2] < posterior[1] < posterior[0]
 
 
+def test_dense_observations_keep_float32_accuracy():
+    """Half-second detections for 2.8 hours: the vanishing probability of each short interval is
+    integrated, not taken as a difference of two float32 log S (which is off by 1.4e-3 here)."""
+    rng = np.random.default_rng(4)
+    times = np.arange(20000) * 0.5
+    lambda_l, lambda_u, p_m, p_f = 1 / 36000, 1 / 60, 0.1, 0.1
+    present = np.ones((4, len(times)), bool)
+    present[1, -10:] = present[3, -60:] = False  # feature 1 gone for 5 s: posterior ~0.24
+    detected = np.where(present, rng.random(present.shape) > p_m, rng.random(present.shape) < p_f)
+    model = tj.models.persistence(lambda_l, lambda_u, p_m, p_f)
+    history = tj.History.from_events(np.broadcast_to(times, present.shape), detected.astype(int))
+    query = times[-1] + 1.0
+    actual = np.asarray(model.predict(tj.fit(model, history), query))
+    expected = [np.exp(_log_posterior_float64(times, row, lambda_l, lambda_u, p_m, p_f, query))
+                for row in detected]
+    np.testing.assert_allclose(actual, expected, atol=1e-5)
+
+
 def _log_e1_float64(x):
     """log E1(x): scipy's E1 below 600 (where it is representable), else its asymptotic series."""
     return np.log(special.exp1(x)) if x < 600 else -x - np.log(x) + np.log1p(-1 / x + 2 / x ** 2)

@@ -10,7 +10,15 @@ observations y_1..y_N at t_1 <= ... <= t_N the posterior is
 
 where p(Y) = L_N + p(Y | T >= t_N) S(t_N - t0) and Rosen's lower partial sum obeys, with L_0 = 0,
 L_n = p(y_n | gone) [L_{n-1} + p(Y_{1:n-1} | T >= t_{n-1}) (S(t_{n-1} - t0) - S(t_n - t0))].
-Everything is kept in log space, so nothing underflows however long a feature has been observed.
+The filter keeps r_N = log(L_N / p(Y | T >= t_N)), for which the recursion reads
+
+    r_n = log(p(y_n | gone) / p(y_n | exists)) + logaddexp(r_{n-1}, log(S(t_{n-1}) - S(t_n))),
+
+and P(T > t | Y) = exp(log S(t - t0) - logaddexp(r_N, log S(t_N - t0))): everything is in log
+space, so nothing underflows however long a feature has been observed, and the log-likelihoods,
+which grow with every observation, never need to be subtracted from one another in float32. The
+vanishing probability S(t_{n-1}) - S(t_n) of a short interval is integrated from the prior's
+density rather than taken as a difference of two float32 log S values (see `log_vanished`).
 
 Order matters: observations are folded in time order. Within a history every feature's valid times
 must not decrease along the step axis, and an update may not contain observations older than the
@@ -32,29 +40,29 @@ from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
 
 
+_SHORT = 0.2  # intervals below this fraction of the elapsed time (and of 1 / lambda_l) are short
+
+
 class PersistenceStats(NamedTuple):
     """Filter state and parameters, all [F] float32 (times are offsets from the state's reference).
 
     start: initialization time t0 (NaN until set: the first observation sets it).
     latest: time of the latest observation (t0 before any).
-    log_survival: log S(latest - t0). log_likelihood: log p(Y | T >= latest).
-    log_lower: log L_N, Rosen's lower partial sum (-inf before any observation).
+    log_survival: log S(latest - t0). log_ratio: r_N = log(L_N / p(Y | T >= latest)), with L_N
+    Rosen's lower partial sum (-inf before any observation).
     lambda_l, lambda_u: rates (1/s) of the survival prior; log_norm = log ln(lambda_u / lambda_l).
-    log_hit_exists, log_miss_exists, log_hit_gone, log_miss_gone: log P(y | state of the feature).
+    log_hit_ratio, log_miss_ratio: log(P(y | gone) / P(y | exists)) of a detection, of a miss.
     """
 
     start: jax.Array
     latest: jax.Array
     log_survival: jax.Array
-    log_likelihood: jax.Array
-    log_lower: jax.Array
+    log_ratio: jax.Array
     lambda_l: jax.Array
     lambda_u: jax.Array
     log_norm: jax.Array
-    log_hit_exists: jax.Array
-    log_miss_exists: jax.Array
-    log_hit_gone: jax.Array
-    log_miss_gone: jax.Array
+    log_hit_ratio: jax.Array
+    log_miss_ratio: jax.Array
 
 
 class Prior(NamedTuple):
@@ -72,16 +80,47 @@ def prior(lambda_l, lambda_u, log_norm) -> Prior:
     return Prior(lambda_l, lambda_u, jnp.log(lambda_l), jnp.log(lambda_u), log_norm)
 
 
-def log_survival(elapsed, constants: Prior):
-    """log S(elapsed) of the general-purpose prior; 0 for elapsed <= 0."""
+def log_survival(elapsed, constants: Prior, log_elapsed=None):
+    """log S(elapsed) of the general-purpose prior; 0 for elapsed <= 0. `log_elapsed`, if the
+    caller has it (for elapsed > 0), saves a logarithm."""
     positive = elapsed > 0
     elapsed = jnp.where(positive, elapsed, 1.0)
-    log_elapsed = jnp.log(elapsed)  # one logarithm for both arguments
+    if log_elapsed is None:
+        log_elapsed = jnp.log(elapsed)
     log_e1_low = log_e1(constants.lambda_l * elapsed, constants.log_lambda_l + log_elapsed)
     # The smaller of the two (lambda_u > lambda_l).
     log_e1_high = log_e1(constants.lambda_u * elapsed, constants.log_lambda_u + log_elapsed)
     log_difference = log_e1_low + log1mexp(log_e1_high - log_e1_low)
     return jnp.where(positive, jnp.minimum(log_difference - constants.log_norm, 0.0), 0.0)
+
+
+def log_density(elapsed, log_elapsed, constants: Prior):
+    """log f(elapsed) of the prior's density f = -S' = (e^-lambda_l s - e^-lambda_u s) /
+    (s ln(lambda_u / lambda_l)), elapsed > 0."""
+    return (-constants.lambda_l * elapsed
+            + log1mexp(-(constants.lambda_u - constants.lambda_l) * elapsed)
+            - log_elapsed - constants.log_norm)
+
+
+def log_vanished(earlier, later, log_s_earlier, log_s_later, log_f_earlier, log_f_later,
+                 constants: Prior):
+    """log(S(earlier) - S(later)) for elapsed times 0 <= earlier <= later, given log S and log f
+    at both: the log-probability that the feature vanished in between.
+
+    Over a short interval the difference of the two float32 log S values keeps too few digits of
+    its small result; there Simpson's rule integrates the density f instead (relative error below
+    2e-5 while the interval is under a fifth of the elapsed time and of 1 / lambda_l).
+    """
+    gap = later - earlier
+    short = (gap > 0) & (gap < _SHORT * earlier) & (gap * constants.lambda_l < _SHORT)
+    middle = jnp.where(short, 0.5 * (earlier + later), 1.0)
+    log_f_middle = log_density(middle, jnp.log(middle), constants)
+    # (gap / 6) (f(a) + 4 f(m) + f(b)), relative to f(b): the three differ little on short intervals.
+    simpson = (jnp.log(jnp.where(short, gap, 6.0) / 6.0) + log_f_later
+               + jnp.log(jnp.exp(log_f_earlier - log_f_later)
+                         + 4.0 * jnp.exp(log_f_middle - log_f_later) + 1.0))
+    difference = log_s_earlier + log1mexp(log_s_later - log_s_earlier)
+    return jnp.where(short, simpson, difference)
 
 
 def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1,
@@ -110,12 +149,12 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
         raise ValueError(f"lambda_l{index} = {float(low.flat[bad[0]])!r} must be < "
                          f"lambda_u{index} = {float(high.flat[bad[0]])!r}")
     num_parameters = next(iter(lengths.values()), None)
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
         per_feature = {
             "lambda_l": params["lambda_l"], "lambda_u": params["lambda_u"],
             "log_norm": np.log(np.log(params["lambda_u"] / params["lambda_l"])),
-            "log_hit_exists": np.log1p(-params["P_M"]), "log_miss_exists": np.log(params["P_M"]),
-            "log_hit_gone": np.log(params["P_F"]), "log_miss_gone": np.log1p(-params["P_F"])}
+            "log_hit_ratio": np.log(params["P_F"]) - np.log1p(-params["P_M"]),
+            "log_miss_ratio": np.log1p(-params["P_F"]) - np.log(params["P_M"])}
 
     def init_options(num_features, padded, initialization_time=None):
         if num_parameters is not None:
@@ -144,35 +183,42 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
 def _init(num_features: int, start, **parameters) -> PersistenceStats:
     zeros = jnp.zeros(num_features, jnp.float32)
     return PersistenceStats(start=start, latest=start, log_survival=zeros,
-                            log_likelihood=zeros,
-                            log_lower=jnp.full(num_features, -jnp.inf, jnp.float32),
+                            log_ratio=jnp.full(num_features, -jnp.inf, jnp.float32),
                             **parameters)
 
 
 def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
     constants = prior(stats.lambda_l, stats.lambda_u, stats.log_norm)
 
+    def at(elapsed):
+        # (positive, elapsed (1 where not), its logarithm): shared by log S and log f.
+        positive = elapsed > 0
+        elapsed = jnp.where(positive, elapsed, 1.0)
+        return positive, elapsed, jnp.log(elapsed)
+
     def step(filter_state, row):
-        start, latest, log_s, log_likelihood, log_lower = filter_state
+        start, latest, log_s, log_f, log_ratio = filter_state
         times, valid, states = row
         if obs.group is not None:
             times, valid = times[obs.group], valid[obs.group]
         hit = states == 1
         start = jnp.where(valid & jnp.isnan(start), times, start)
-        log_s_now = log_survival(times - start, constants)
-        # log(S(t_{n-1}) - S(t_n)): the feature vanished between the two observations.
-        log_vanished = log_s + log1mexp(log_s_now - log_s)
-        new = (start, times, log_s_now,
-               log_likelihood + jnp.where(hit, stats.log_hit_exists, stats.log_miss_exists),
-               jnp.where(hit, stats.log_hit_gone, stats.log_miss_gone)
-               + jnp.logaddexp(log_lower, log_likelihood + log_vanished))
+        positive, elapsed, log_elapsed = at(times - start)
+        log_s_now = log_survival(jnp.where(positive, elapsed, 0.0), constants, log_elapsed)
+        log_f_now = log_density(elapsed, log_elapsed, constants)
+        vanished = log_vanished(latest - start, times - start, log_s, log_s_now, log_f, log_f_now,
+                                constants)
+        new = (start, times, log_s_now, log_f_now,
+               jnp.where(hit, stats.log_hit_ratio, stats.log_miss_ratio)
+               + jnp.logaddexp(log_ratio, vanished))
         return tuple(jnp.where(valid, a, b) for a, b in zip(new, filter_state)), None
 
-    initial = (stats.start, stats.latest, stats.log_survival, stats.log_likelihood,
-               stats.log_lower)
-    final, _ = jax.lax.scan(step, initial, (obs.times.T, obs.mask.T, obs.states.T))
-    return stats._replace(**dict(zip(("start", "latest", "log_survival", "log_likelihood",
-                                      "log_lower"), final)))
+    _, elapsed, log_elapsed = at(stats.latest - stats.start)
+    initial = (stats.start, stats.latest, stats.log_survival,
+               log_density(elapsed, log_elapsed, constants), stats.log_ratio)
+    (start, latest, log_s, _, log_ratio), _ = jax.lax.scan(
+        step, initial, (obs.times.T, obs.mask.T, obs.states.T))
+    return stats._replace(start=start, latest=latest, log_survival=log_s, log_ratio=log_ratio)
 
 
 def _predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
@@ -181,11 +227,10 @@ def _predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
     times = jnp.maximum(offsets[None, :], stats.latest[:, None])
     log_s = log_survival(times - start, prior(stats.lambda_l[:, None], stats.lambda_u[:, None],
                                               stats.log_norm[:, None]))
-    log_evidence = jnp.logaddexp(stats.log_lower, stats.log_likelihood + stats.log_survival)
-    # p(Y) = 0 only for observations the parameters call impossible (P_M = P_F = 0).
-    posterior = jnp.where(jnp.isfinite(log_evidence)[:, None],
-                          jnp.exp(stats.log_likelihood[:, None] + log_s
-                                  - log_evidence[:, None]), 0.0)
+    # log(p(Y) / p(Y | T >= t_N)); NaN only for observations the parameters call impossible.
+    log_relative_evidence = jnp.logaddexp(stats.log_ratio, stats.log_survival)[:, None]
+    posterior = jnp.where(jnp.isnan(log_relative_evidence), 0.0,
+                          jnp.exp(log_s - log_relative_evidence))
     return jnp.where(started[:, None], jnp.minimum(posterior, 1.0), 1.0)
 
 
