@@ -115,7 +115,7 @@ def log_vanished(earlier, later, log_s_earlier, log_s_later, log_f_earlier, log_
     short = (gap > 0) & (gap < _SHORT * earlier) & (gap * constants.lambda_l < _SHORT)
     middle = jnp.where(short, 0.5 * (earlier + later), 1.0)
     log_f_middle = log_density(middle, jnp.log(middle), constants)
-    # (gap / 6) (f(a) + 4 f(m) + f(b)), relative to f(b): the three differ little on short intervals.
+    # (gap / 6) (f(a) + 4 f(m) + f(b)), relative to f(b), which differs little from the others.
     simpson = (jnp.log(jnp.where(short, gap, 6.0) / 6.0) + log_f_later
                + jnp.log(jnp.exp(log_f_earlier - log_f_later)
                          + 4.0 * jnp.exp(log_f_middle - log_f_later) + 1.0))
