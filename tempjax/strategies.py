@@ -411,6 +411,8 @@ def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
     at_threshold = keys == threshold_f
     tie = at_threshold & (_per_feature(remaining, segments) > 0)
 
+    needed = _per_feature(remaining, segments)
+
     def lower_indices_first():
         # Among the ties of a segment, the `remaining` smallest positions in the row.
         position = jnp.arange(keys.shape[0], dtype=jnp.int32) % segments.width
@@ -419,8 +421,19 @@ def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
         cut, _, _ = _threshold(index_keys, segments, tie, remaining, index_bits)
         return tie & (index_keys >= _per_feature(cut, segments))
 
+    def lower_indices_first_contiguous():
+        # Maps stored feature after feature (as routes are): a tie's rank is the number of ties
+        # before it in its map, a prefix count.
+        before = jnp.cumsum(tie, dtype=jnp.int32) - tie
+        index = jnp.arange(keys.shape[0], dtype=jnp.int32)
+        first = jnp.concatenate([jnp.ones(1, bool), segments.ids[1:] != segments.ids[:-1]])
+        start = lax.cummax(jnp.where(first, index, 0))
+        return tie & (before - before[start] < needed)
+
     partial = jnp.any((equal > remaining) & (remaining > 0)) & ~jnp.asarray(ties)
-    broken = lax.cond(partial, lower_indices_first, lambda: tie)
+    contiguous = jnp.all(segments.ids[1:] >= segments.ids[:-1])
+    broken = lax.cond(partial, lambda: lax.cond(contiguous, lower_indices_first_contiguous,
+                                                lower_indices_first), lambda: tie)
     return (keys > threshold_f) | jnp.where(ties, at_threshold, broken)
 
 

@@ -119,6 +119,15 @@ def test_many_maps_and_features_against_the_reference():
         for n in (1, 17, 60):
             np.testing.assert_array_equal(np.asarray(S.n_best(scores, n, groups)),
                                           reference_n_best(scores, n, groups))
+    # Maps stored feature after feature (the layout of a route): ties by a prefix count.
+    contiguous = np.sort(groups)
+    for scores in (tied, continuous, np.zeros(3000, np.float32)):
+        for n in (1, 17, 200):
+            np.testing.assert_array_equal(np.asarray(S.n_best(scores, n, contiguous)),
+                                          reference_n_best(scores, n, contiguous))
+            rows = np.stack([scores, scores[::-1]])
+            np.testing.assert_array_equal(np.asarray(S.n_best(rows, n, contiguous))[1],
+                                          reference_n_best(scores[::-1], n, contiguous))
     # One feature per map: the histograms shrink to few bins per digit.
     own = np.arange(300)
     assert np.asarray(S.n_best(continuous[:300], 1, own)).all()
