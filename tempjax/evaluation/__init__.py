@@ -1,12 +1,10 @@
 """Evaluation: how well scores predict the matches that later happened."""
-from . import navigation
-from .predictive import brier_score, log_loss, precision_at_fraction, roc_auc
+from . import metrics, navigation
+from .metrics import brier_score, log_loss, precision_at_fraction, roc_auc
 from .statistics import Domination, PairedTests, cdf, domination, paired_tests
-# The comparison function `predictive` takes the name of the metrics module in this namespace; the
-# metrics stay importable with `from tempjax.evaluation.predictive import ...`.
 from .comparison import PredictiveComparison, PredictiveScores, predict_at, predictive
 from . import grid, report, seasonal  # noqa: E402 - after the metrics they use
 
-__all__ = ["navigation", "brier_score", "log_loss", "precision_at_fraction", "roc_auc",
+__all__ = ["navigation", "metrics", "brier_score", "log_loss", "precision_at_fraction", "roc_auc",
            "Domination", "PairedTests", "cdf", "domination", "paired_tests", "grid", "report",
            "seasonal", "predictive", "predict_at", "PredictiveComparison", "PredictiveScores"]

@@ -9,7 +9,7 @@ import numpy as np
 from .. import _checks
 from ..history import History
 from ..models.base import ModelState, TemporalModel, fit
-from .predictive import brier_score, log_loss, roc_auc
+from .metrics import brier_score, log_loss, roc_auc
 
 _QUERY_BLOCK = 4096  # prediction times per call (scores [F, block] at a time)
 
