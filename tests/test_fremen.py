@@ -2,6 +2,7 @@
 exact phases, incremental use, inspection, order errors and the memory-lean fit + predict."""
 import importlib
 
+import jax
 import numpy as np
 import pytest
 
@@ -227,6 +228,14 @@ def test_fit_predict_equals_fit_then_predict_and_compiles_once(layout):
     assert compiled == []
     assert scores.shape == (50, 5)
     assert tj.models.fremen_fit_predict(model, second, queries[0]).shape == (50,)
+
+
+@pytest.mark.parametrize("largest", [6, 2 ** 23])   # packed 32-bit sort; too wide for it
+def test_tiles_order_features_stably_by_key(largest):
+    rng = np.random.default_rng(4)
+    key = rng.integers(0, 7, 1000).astype(np.int32) * (largest // 6)
+    order = np.asarray(fremen_module._stable_order(jax.numpy.asarray(key), largest))
+    np.testing.assert_array_equal(order, np.argsort(key, kind="stable"))
 
 
 def test_order_errors_match_the_formula():

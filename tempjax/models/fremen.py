@@ -411,7 +411,7 @@ def _tiles(obs: Observations, active) -> _Tiles:
         if active is None:
             return _Tiles(rows.reshape(batches, per_batch, 1), rows.reshape(batches, per_batch),
                           batches, None)
-        order = jnp.argsort(~active, stable=True).astype(jnp.int32)     # active features first
+        order = _stable_order((~active).astype(jnp.int32), 1)            # active features first
         count = jnp.sum(active, dtype=jnp.int32)
         members = jnp.where(rows < count, jnp.pad(order, (0, len(rows) - features)), features)
         slot = jnp.zeros(features, jnp.int32).at[order].set(jnp.arange(features, dtype=jnp.int32))
@@ -432,7 +432,7 @@ def _tiles(obs: Observations, active) -> _Tiles:
     tiles_of_map = ((sizes + width - 1) // width).at[maps].set(0)
     first_tile = jnp.cumsum(tiles_of_map) - tiles_of_map
     first_feature = jnp.cumsum(sizes) - sizes
-    order = jnp.argsort(key, stable=True).astype(jnp.int32)
+    order = _stable_order(key, maps)
     sorted_key = key[order]
     rank = jnp.arange(features, dtype=jnp.int32) - first_feature[sorted_key]
     sorted_tile = first_tile[sorted_key] + rank // width
@@ -442,6 +442,20 @@ def _tiles(obs: Observations, active) -> _Tiles:
     slot = jnp.zeros(features, jnp.int32).at[order].set(sorted_slot)
     return _Tiles(members.reshape(-1, per_batch, width), rows.reshape(-1, per_batch),
                   -(-jnp.sum(tiles_of_map) // per_batch), slot)
+
+
+def _stable_order(key, largest: int):
+    """The stable argsort [F] int32 of `key` [F] (values 0 .. largest).
+
+    One sort of key * F + index (unique, so stability is free) where it fits 32 bits: a single
+    operand sorts about four times as fast as the (key, index) pairs of a stable argsort on the CPU.
+    """
+    features = key.shape[0]
+    if (largest + 1) * features > 2 ** 32:
+        return jnp.argsort(key, stable=True).astype(jnp.int32)
+    index = jnp.arange(features, dtype=jnp.uint32)
+    packed = lax.sort(key.astype(jnp.uint32) * jnp.uint32(features) + index)
+    return (packed % jnp.uint32(features)).astype(jnp.int32)
 
 
 def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
