@@ -15,14 +15,17 @@ BUCKET_STEP = 1 << 16
 
 
 def bucket(n: int, minimum: int = 8) -> int:
-    """Padded size for `n`: the next power of two up to 65536, then the next multiple of 65536.
+    """Padded size for `n`: the next power of two up to 65536; above, the next multiple of an
+    eighth of the power of two below n, at most 65536.
 
-    Histories of similar size share one compiled kernel; the waste stays under 7% for large inputs.
+    Histories of similar size share one compiled kernel; above 65536 the padding adds at most 12.5%
+    (at most 6.6% above a million).
     """
     n = max(int(n), minimum)
     if n <= BUCKET_STEP:
         return 1 << (n - 1).bit_length()
-    return -(-n // BUCKET_STEP) * BUCKET_STEP
+    step = min(BUCKET_STEP, 1 << ((n - 1).bit_length() - 4))
+    return -(-n // step) * step
 
 
 def as_origin(name: str, value) -> int:

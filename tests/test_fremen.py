@@ -238,6 +238,13 @@ def test_tiles_order_features_stably_by_key(largest):
     np.testing.assert_array_equal(order, np.argsort(key, kind="stable"))
 
 
+@pytest.mark.parametrize("order", [1, 2, 3])     # streamed over the periods; lax.top_k
+def test_strongest_components_equal_top_k_with_ties(order):
+    amplitude = np.random.default_rng(5).integers(0, 4, (300, 84)).astype(np.float32)
+    index = fremen_module._strongest(jax.numpy.asarray(amplitude), order)
+    np.testing.assert_array_equal(index, jax.lax.top_k(amplitude, order)[1])
+
+
 def test_order_errors_match_the_formula():
     rng = np.random.default_rng(4)
     times = np.sort(rng.integers(0, 14 * 86400, (6, 150)), axis=1)

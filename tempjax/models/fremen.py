@@ -44,6 +44,11 @@ _TIME_BLOCK = 256
 _BATCH_ROWS = 1024
 _MAX_TILE_FEATURES = 256
 _FEATURE_BLOCK = 2048
+# The largest order and number of candidate periods for which _strongest streams over the periods
+# instead of calling lax.top_k: the loop is unrolled, and its size adds to the compile time
+# (about a second for order 2 of 84 periods).
+_STREAMED_ORDER = 2
+_STREAMED_PERIODS = 128
 
 
 class FremenStats(NamedTuple):
@@ -354,17 +359,48 @@ def _coefficients(count, positives, signal, balance):
 
 
 def _select(count, positives, signal, balance, order: int) -> _Fitted:
-    """The `order` components of largest |c|; lax.top_k puts the lower index, i.e. the longer
-    period, first among equal amplitudes."""
+    """The `order` components of largest |c|, the lower index (the longer period) first among
+    equal amplitudes."""
     coefficients = _coefficients(count, positives, signal, balance)
     mean = _mean(count, positives)
-    if order == 0:
-        index = jnp.zeros(count.shape + (0,), jnp.int32)
-    else:
-        amplitude = jnp.sqrt(coefficients[..., 0, :] ** 2 + coefficients[..., 1, :] ** 2)
-        index = lax.top_k(amplitude, order)[1]
+    amplitude = jnp.sqrt(coefficients[..., 0, :] ** 2 + coefficients[..., 1, :] ** 2)
+    index = _strongest(amplitude, order)
     kept = jnp.take_along_axis(coefficients, index[..., None, :], axis=-1)
     return _Fitted(mean, index, kept)
+
+
+def _strongest(amplitude, order: int):
+    """Indices [..., order] of the largest values along the last axis, in decreasing order, the
+    lower index first among equals (as lax.top_k).
+
+    For a few components of a few hundred periods, one pass over the periods keeps a sorted list
+    of the best `order` values of every feature: elementwise across features, it fuses into one
+    loop, about five times as fast as lax.top_k on the CPU.
+    """
+    periods = amplitude.shape[-1]
+    if order == 0:
+        return jnp.zeros(amplitude.shape[:-1] + (0,), jnp.int32)
+    if order > _STREAMED_ORDER or periods > _STREAMED_PERIODS:
+        return lax.top_k(amplitude, order)[1]
+    best = [jnp.full(amplitude.shape[:-1], -jnp.inf, amplitude.dtype)] * order
+    index = [jnp.zeros(amplitude.shape[:-1], jnp.int32)] * order
+    for k in range(periods):
+        value = amplitude[..., k]
+        # best is sorted decreasingly, so `above` is False, then True along the list: the value
+        # enters where it first beats an entry (strictly, so an equal earlier period stays ahead)
+        # and pushes the rest down by one.
+        above = [value > b for b in best]
+        best, index = zip(*[_insert(above, j, value, k, best, index) for j in range(order)])
+    return jnp.stack(index, axis=-1)
+
+
+def _insert(above, j, value, k, best, index):
+    """Entry j of the sorted list once `value` (period k) has entered it."""
+    entry = (jnp.where(above[j], value, best[j]), jnp.where(above[j], k, index[j]))
+    if j == 0:
+        return entry
+    return (jnp.where(above[j - 1], best[j - 1], entry[0]),
+            jnp.where(above[j - 1], index[j - 1], entry[1]))
 
 
 def _blocks(function, tree):
