@@ -6,6 +6,8 @@ fit+predict (tj.fit then model.predict) and fit_predict (tj.models.fremen_fit_pr
 forms the [F, K] statistics). numpy computes the same sums in float64: per observation phasors (event layout) or
 per map phasors gathered for every feature (map layout), in blocks of features; it is timed on at
 most `NUMPY_FEATURES` features and scaled linearly (its cost is linear in the number of features).
+`fit/maps vs numpy matmul` compares the same fit with numpy doing one BLAS matrix product per map
+instead (float64, both cores), a far stronger baseline than the vectorised formula.
 
 `memory_row(features)` runs, in a fresh process, a map-layout fit + predict of that many features
 by `tj.models.fremen_fit_predict` and by `tj.fit` + `model.predict`, and reports the peak resident
@@ -67,6 +69,12 @@ def run(sizes, repeats) -> list[Row]:
             numpy_fit = time_numpy(lambda: numpy_sums(numpy_history, periods), repeats=numpy_runs)
             rows.append(_row(f"fit/{layout}", features, STEPS, fit_compile, fit_runs, numpy_fit,
                              scale, note))
+            if layout == "maps":
+                numpy_matmul = time_numpy(lambda: numpy_sums_by_map(numpy_history, periods),
+                                          repeats=numpy_runs)
+                rows.append(_row("fit/maps vs numpy matmul", features, STEPS, fit_compile,
+                                 fit_runs, numpy_matmul, scale,
+                                 {**note, "numpy": "one BLAS matrix product per map"}))
 
             state = tj.fit(model, history)
             sums = numpy_sums(numpy_history, periods)
@@ -135,6 +143,24 @@ def numpy_sums(history: tj.History, periods: np.ndarray):
         signal[block] = np.einsum("ft,ftk->fk", x[block], phasors)
         balance[block] = phasors.sum(axis=1)
     return valid.sum(axis=1), x.sum(axis=1), signal, balance
+
+
+def numpy_sums_by_map(history: tj.History, periods: np.ndarray):
+    """`numpy_sums` of a map-layout history with one float64 BLAS product [features of the map, T]
+    x [T, 2K] per map (a Python loop over the maps): what a numpy user who knows BLAS writes."""
+    obs = history.observations()
+    x = (obs.states == 1).astype(np.float64)
+    angle = 2 * np.pi / periods * np.fmod(obs.times.astype(np.float64)[..., None], periods)
+    phasors = np.concatenate([np.cos(angle), np.sin(angle)], axis=-1) * obs.mask[..., None]
+    order = np.argsort(obs.group, kind="stable")
+    bounds = np.searchsorted(obs.group[order], np.arange(len(obs.times) + 1))
+    sums = np.zeros((len(x), 2 * len(periods)))
+    for row in range(len(obs.times)):
+        members = order[bounds[row]:bounds[row + 1]]
+        sums[members] = x[members] @ phasors[row]
+    balance = phasors.sum(axis=1)[obs.group]
+    signal, balance = (a[:, :len(periods)] + 1j * a[:, len(periods):] for a in (sums, balance))
+    return obs.feature_mask.sum(axis=1), x.sum(axis=1), signal, balance
 
 
 def numpy_predict(sums, periods, order, offsets):
