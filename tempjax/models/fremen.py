@@ -373,9 +373,9 @@ def _strongest(amplitude, order: int):
     """Indices [..., order] of the largest values along the last axis, in decreasing order, the
     lower index first among equals (as lax.top_k).
 
-    For a few components of a few hundred periods, one pass over the periods keeps a sorted list
-    of the best `order` values of every feature: elementwise across features, it fuses into one
-    loop, about five times as fast as lax.top_k on the CPU.
+    Up to _STREAMED_ORDER components of up to _STREAMED_PERIODS periods, one pass over the periods
+    keeps a sorted list of the best `order` values of every feature: elementwise across features,
+    it fuses into one loop, about five times as fast as lax.top_k on the CPU.
     """
     periods = amplitude.shape[-1]
     if order == 0:
