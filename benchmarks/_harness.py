@@ -6,7 +6,11 @@ import time
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from tempjax._time import bucket
+from tempjax.models.base import device_observations
 
 
 @dataclasses.dataclass
@@ -100,3 +104,18 @@ def format_table(rows: list[Row]) -> str:
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     return "\n".join("  ".join(cell.rjust(w) if i >= 2 else cell.ljust(w)
                                for i, (cell, w) in enumerate(zip(line, widths))) for line in lines)
+
+
+def bare_kernel(model, history, query: float):
+    """The model's update + predict kernels compiled together, from its initial state, and their
+    device arguments: a fit + predict at `query` without the host wrapper."""
+    kernel = model.kernel
+
+    @jax.jit
+    def update_and_predict(stats, obs, offsets):
+        return kernel.predict(kernel.update(stats, obs), offsets)
+
+    obs = device_observations(history, bucket(history.num_features), history.origin)
+    stats = model.init(history.num_features).stats
+    offsets = jnp.asarray([query - history.origin], jnp.float32)
+    return update_and_predict, (stats, obs, offsets)

@@ -27,10 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import tempjax as tj
-from tempjax._time import bucket
-from tempjax.models.base import device_observations
 
-from ._harness import Row, median, time_interleaved
+from ._harness import Row, bare_kernel, median, time_interleaved
 
 STEPS = 128
 FEATURES_PER_MAP = 200
@@ -99,7 +97,7 @@ def run(sizes, repeats) -> list[Row]:
             model = build()
             calls[f"{name} fit+predict"] = (
                 lambda model=model: model.predict(tj.fit(model, history), query))
-            kernel_call, kernel_args = _bare_kernel(model, history, query)
+            kernel_call, kernel_args = bare_kernel(model, history, query)
             calls[f"{name} kernel"] = lambda f=kernel_call, a=kernel_args: f(*a)
             calls[f"{name} numpy"] = lambda f=numpy_model: f(*arrays)
             for case in ("fit+predict", "kernel"):
@@ -126,21 +124,6 @@ def run(sizes, repeats) -> list[Row]:
                                 numpy_runs, dict(notes), stream_s))
         del history, arrays, padded, states, device_states, calls, checks
     return rows
-
-
-def _bare_kernel(model, history, query):
-    """The model's update + predict kernels compiled together, and their device arguments."""
-    kernel = model.kernel
-
-    @jax.jit
-    def update_and_predict(stats, obs, offsets):
-        return kernel.predict(kernel.update(stats, obs), offsets)
-
-    padded_features = bucket(history.num_features)
-    obs = device_observations(history, padded_features, history.origin)
-    stats = model.init(history.num_features).stats
-    offsets = jnp.asarray([query - history.origin], jnp.float32)
-    return update_and_predict, (stats, obs, offsets)
 
 
 def _first_call(call) -> float:

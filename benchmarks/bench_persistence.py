@@ -22,14 +22,12 @@ from __future__ import annotations
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import tempjax as tj
 from tempjax._time import bucket
-from tempjax.models.base import device_observations
 
-from ._harness import Row, median, time_interleaved
+from ._harness import Row, bare_kernel, median, time_interleaved
 
 STEPS = 128
 NUMPY_FEATURES = 100_000
@@ -99,7 +97,7 @@ def run(sizes, repeats) -> list[Row]:
         subset = min(features, NUMPY_FEATURES)
         scale = features / subset
         calls = {"fit+predict": lambda: model.predict(tj.fit(model, history), query)}
-        kernel_call, kernel_args = _bare_kernel(model, history, query)
+        kernel_call, kernel_args = bare_kernel(model, history, query)
         calls["kernel"] = lambda: kernel_call(*kernel_args)
         calls["numpy"] = lambda: numpy_filter(times[:subset], states[:subset], query)
         first = {name: time_interleaved({name: calls[name]}, 1)[name][0]
@@ -118,14 +116,3 @@ def run(sizes, repeats) -> list[Row]:
     return rows
 
 
-def _bare_kernel(model, history, query):
-    kernel = model.kernel
-
-    @jax.jit
-    def update_and_predict(stats, obs, offsets):
-        return kernel.predict(kernel.update(stats, obs), offsets)
-
-    obs = device_observations(history, bucket(history.num_features), history.origin)
-    stats = model.init(history.num_features).stats
-    offsets = jnp.asarray([query - history.origin], jnp.float32)
-    return update_and_predict, (stats, obs, offsets)
