@@ -241,8 +241,8 @@ def test_tiles_order_features_stably_by_key(largest):
 @pytest.mark.parametrize("order", [1, 2, 3])     # streamed over the periods; lax.top_k
 def test_strongest_components_equal_top_k_with_ties(order):
     amplitude = np.random.default_rng(5).integers(0, 4, (300, 84)).astype(np.float32)
-    index = fremen_module._strongest(jax.numpy.asarray(amplitude), order)
-    np.testing.assert_array_equal(index, jax.lax.top_k(amplitude, order)[1])
+    index = fremen_module._strongest(jax.numpy.asarray(amplitude.T), order)   # periods first
+    np.testing.assert_array_equal(np.asarray(index).T, jax.lax.top_k(amplitude, order)[1])
 
 
 def test_order_errors_match_the_formula():

@@ -163,3 +163,19 @@ def test_bad_use_raises(entry):
         model.predict(state, np.zeros((2, 2)))
     with pytest.raises(TypeError, match="History"):
         model.update(state, history.states)
+
+
+@pytest.mark.parametrize("padded_queries, queries, scalar", [(4, 4, False), (4, 3, False),
+                                                             (1, 1, True), (4, 1, True)])
+def test_scores_of_the_real_features_are_cut_from_the_padded_ones(padded_queries, queries,
+                                                                   scalar):
+    from tempjax.models.base import _slice_scores
+    padded = jnp.arange(16 * padded_queries, dtype=jnp.float32).reshape(16, padded_queries)
+    scores = _slice_scores(padded, 10, queries, scalar)
+    expected = np.asarray(padded)[:10, 0] if scalar else np.asarray(padded)[:10, :queries]
+    np.testing.assert_array_equal(np.asarray(scores), expected)
+    prefix = (1 if scalar else queries) == padded_queries
+    if prefix and jax.devices()[0].platform == "cpu":   # a prefix of the buffer: no copy
+        assert scores.unsafe_buffer_pointer() == padded.unsafe_buffer_pointer()
+    del padded
+    np.testing.assert_array_equal(np.asarray(scores), expected)   # the view outlives the padding

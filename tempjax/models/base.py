@@ -150,11 +150,26 @@ def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
     return to_offsets(np.atleast_1d(array), reference or 0), scalar
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def _slice_scores(scores: jax.Array, num_features: int, num_queries: int, scalar: bool):
-    """The real features' scores, [F] (scalar time) or [F, Q]: one slicing call, like an eager slice
-    compiled per shape, instead of two."""
+    """The real features' scores, [F] (scalar time) or [F, Q], of the padded scores [F', Q'].
+
+    On the CPU, where they are a prefix of the buffer (Q = Q', or Q' = 1 for a scalar time), the
+    result is a view of it: no copy, where slicing would copy them (about 12 ms for 1e5 x 100).
+    """
+    if (1 if scalar else num_queries) == scores.shape[1] and _on_cpu(scores):
+        prefix = np.asarray(scores)[:num_features]
+        return jax.device_put(prefix[:, 0] if scalar else prefix)  # adopts the aligned buffer
+    return _slice_compiled(scores, num_features, num_queries, scalar)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _slice_compiled(scores: jax.Array, num_features: int, num_queries: int, scalar: bool):
+    # One slicing call, like an eager slice compiled per shape, instead of two.
     return scores[:num_features, 0] if scalar else scores[:num_features, :num_queries]
+
+
+def _on_cpu(array: jax.Array) -> bool:
+    return all(device.platform == "cpu" for device in array.devices())
 
 
 def _pad_queries(offsets: np.ndarray) -> np.ndarray:

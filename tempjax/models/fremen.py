@@ -32,7 +32,7 @@ from .. import _checks
 from .._phase import PeriodTable, period_table, reduced_angle, take, unit_phasor
 from .._time import bucket
 from ..history import History, Observations
-from .base import (Kernel, ModelState, TemporalModel, _pad_queries, _slice_scores,
+from .base import (Kernel, ModelState, TemporalModel, _slice_scores,
                    device_observations, make_model, prediction_offsets)
 from .counting import tally
 
@@ -157,14 +157,17 @@ def fremen_spectrum(model: TemporalModel, state: ModelState) -> FremenComponents
 def fremen_fit_predict(model: TemporalModel, history: History, times) -> jax.Array:
     """`model.predict(tj.fit(model, history), times)` without forming the [F, K] statistics.
 
-    For large routes: the device holds the history, O(F x order) components and the scores.
+    For large routes: the device holds the history, O(F x order) components and the scores. The
+    fit is compiled once per shape bucket, the evaluation once per number of times.
     """
     engine = _model_engine(model)
     if not isinstance(history, History):
         raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
     offsets, scalar = prediction_offsets(times, history.origin)
     obs = device_observations(history, bucket(history.num_features), history.origin)
-    scores = engine.fit_predict_compiled(obs, jnp.asarray(_pad_queries(offsets)))
+    # Two calls, the evaluation compiled for the exact number of times: its scores [F', Q] are
+    # then returned without a copy (_slice_scores); the fit is compiled once per shape bucket.
+    scores = engine.evaluate_compiled(engine.fit_compiled(obs), jnp.asarray(offsets))
     return _slice_scores(scores, history.num_features, len(offsets), scalar)
 
 
@@ -205,7 +208,7 @@ class _Engine:
         self.components_compiled = jax.jit(self.components)
         self.spectrum_compiled = jax.jit(self.spectrum)
         self.fit_compiled = jax.jit(self.fit)
-        self.fit_predict_compiled = jax.jit(self.fit_predict)
+        self.evaluate_compiled = jax.jit(self.evaluate)
         self.order_errors_compiled = jax.jit(self.order_errors, static_argnums=2)
 
     @property
@@ -222,14 +225,15 @@ class _Engine:
     def update(self, stats: FremenStats, obs: Observations) -> FremenStats:
         count, positives = _counts(obs)
         if obs.group is None:
-            signal, balance = _tile_spectra(
-                obs, self.table,
-                lambda members, signal, balance: (signal, jnp.broadcast_to(balance[:, None],
-                                                                           signal.shape)))
+            def rows(members, signal, balance):
+                signal = jnp.moveaxis(signal, -1, 1)
+                return signal, jnp.broadcast_to(balance[:, None], signal.shape)
+            signal, balance = _tile_spectra(obs, self.table, rows)
         else:
             # A feature never matched adds nothing to its signal sums: it needs no tile row.
             map_balance = _map_balance(obs, self.table)
-            signal = _tile_spectra(obs, self.table, lambda members, signal, balance: signal,
+            signal = _tile_spectra(obs, self.table,
+                                   lambda members, signal, balance: jnp.moveaxis(signal, -1, 1),
                                    positives > 0, map_balance)
             balance = map_balance[obs.group]
         return FremenStats(stats.count + count, stats.positives + positives,
@@ -241,45 +245,45 @@ class _Engine:
     # Stages --------------------------------------------------------------------------------------
 
     def components(self, stats: FremenStats) -> _Fitted:
-        return _blocks(lambda s: _select(*s, self.order), stats)
+        return _blocks(lambda s: _select(*_columns(s), self.order), stats)
 
     def spectrum(self, stats: FremenStats) -> _Fitted:
         def everything(s):
             index = jnp.broadcast_to(jnp.arange(self.num_periods, dtype=jnp.int32),
                                      s.count.shape + (self.num_periods,))
-            return _select(*s, 0)._replace(index=index, coefficients=_coefficients(*s))
+            return _Fitted(_mean(s.count, s.positives), index, stats_coefficients(s))
         return _blocks(everything, stats)
 
     def evaluate(self, fitted: _Fitted, offsets: jax.Array) -> jax.Array:
         cos, sin = unit_phasor(reduced_angle(offsets[:, None], self.table))  # [Q, K]
         cos, sin = cos.T, sin.T
 
-        def block(f):
-            # One row gather per kept component: cheaper than a [B, J, Q] gather.
-            scores = jnp.broadcast_to(f.mean[:, None], f.mean.shape + offsets.shape)
-            for j in range(f.index.shape[1]):
-                scores = scores + 2.0 * (f.coefficients[:, 0, j, None] * cos[f.index[:, j]]
-                                         + f.coefficients[:, 1, j, None] * sin[f.index[:, j]])
-            return self._clip(scores)
-        return _blocks(block, fitted)
+        # One fused loop over [F, Q] (its only array), with one row gather per kept component:
+        # cheaper than a [F, J, Q] gather.
+        scores = fitted.mean[:, None]
+        for j in range(fitted.index.shape[1]):
+            scores = scores + 2.0 * (fitted.coefficients[:, 0, j, None] * cos[fitted.index[:, j]]
+                                     + fitted.coefficients[:, 1, j, None] * sin[fitted.index[:, j]])
+        return self._clip(jnp.broadcast_to(scores, fitted.mean.shape + offsets.shape))
 
     def fit(self, obs: Observations) -> _Fitted:
         count, positives = _counts(obs)
         # A constant signal has c = 0 at every period: its components need no spectral sums.
         varying = (positives > 0) & (positives < count)
 
+        mean, scale = _factors(count, positives)
+
         def kept(members, signal, balance):
-            return _select(_gather(count, members), _gather(positives, members), signal,
-                           balance[:, None], self.order)
+            # An empty tile slot (member F) reads the last feature's factors; its row is unused.
+            return _select(jnp.take(mean, members, mode="clip"),
+                           jnp.take(scale, members, mode="clip"), signal, balance[..., None],
+                           self.order)
 
-        map_balance = None if obs.group is None else _map_balance(obs, self.table)
-        fitted = _tile_spectra(obs, self.table, kept, varying, map_balance)
+        # The balance sums of a tile's row come from the same products as its features' sums.
+        fitted = _tile_spectra(obs, self.table, kept, varying)
         longest = jnp.arange(self.order, dtype=jnp.int32)  # where every |c| ties at 0
-        return _Fitted(_mean(count, positives),
-                       jnp.where(varying[:, None], fitted.index, longest), fitted.coefficients)
-
-    def fit_predict(self, obs: Observations, offsets: jax.Array) -> jax.Array:
-        return self.evaluate(self.fit(obs), offsets)
+        return _Fitted(mean, jnp.where(varying[:, None], fitted.index, longest),
+                       fitted.coefficients)
 
     def order_errors(self, stats: FremenStats, obs: Observations, squared: bool) -> jax.Array:
         fitted = self.components(stats)
@@ -350,48 +354,70 @@ def _mean(count, positives):
     return jnp.where(count > 0, positives.astype(jnp.float32) / n, 0.5)
 
 
-def _coefficients(count, positives, signal, balance):
-    """c [..., 2, K] = (sum x e^{jwt} - p0 sum e^{jwt}) / n; exactly 0 for a constant signal."""
-    n = jnp.maximum(count, 1).astype(jnp.float32)[..., None, None]
-    mean = positives.astype(jnp.float32)[..., None, None] / n
-    constant = ((positives == 0) | (positives == count))[..., None, None]
-    return jnp.where(constant, 0.0, (signal - mean * balance) / n)
+def _factors(count, positives):
+    """Per feature: p0 (_mean) and the scale of its coefficients, 1 / n, or 0 for a constant
+    signal, whose c is exactly 0 at every period."""
+    n = jnp.maximum(count, 1).astype(jnp.float32)
+    constant = (positives == 0) | (positives == count)
+    return _mean(count, positives), jnp.where(constant, 0.0, 1.0 / n)
 
 
-def _select(count, positives, signal, balance, order: int) -> _Fitted:
+def _columns(stats: FremenStats):
+    """A block of stored statistics ([B], [B, 2, K]) as the arguments of _select (features last):
+    mean, scale [B], signal, balance [2, K, B]."""
+    return (*_factors(stats.count, stats.positives), jnp.moveaxis(stats.signal, 0, -1),
+            jnp.moveaxis(stats.balance, 0, -1))
+
+
+def stats_coefficients(stats: FremenStats) -> jax.Array:
+    """c [F, 2, K] of every candidate period from the statistics of F features."""
+    return jnp.moveaxis(_coefficients(*_columns(stats)), -1, 0)
+
+
+def _coefficients(mean, scale, signal, balance):
+    """c [..., 2, K, C] = (sum x e^{jwt} - p0 sum e^{jwt}) / n of C features from their factors
+    mean, scale [..., C] (_factors)."""
+    mean, scale = jnp.expand_dims(mean, (-3, -2)), jnp.expand_dims(scale, (-3, -2))
+    return (signal - mean * balance) * scale
+
+
+def _select(mean, scale, signal, balance, order: int) -> _Fitted:
     """The `order` components of largest |c|, the lower index (the longer period) first among
-    equal amplitudes."""
-    coefficients = _coefficients(count, positives, signal, balance)
-    mean = _mean(count, positives)
-    amplitude = jnp.sqrt(coefficients[..., 0, :] ** 2 + coefficients[..., 1, :] ** 2)
+    equal amplitudes, from the sums of C features in the features-last layout (mean, scale
+    [..., C] from _factors, signal [..., 2, K, C], balance broadcastable to it), which keeps every
+    stage contiguous across features. Returns mean [..., C], index [..., C, J], coefficients
+    [..., C, 2, J]."""
+    coefficients = _coefficients(mean, scale, signal, balance)
+    amplitude = jnp.sqrt(coefficients[..., 0, :, :] ** 2 + coefficients[..., 1, :, :] ** 2)
     index = _strongest(amplitude, order)
-    kept = jnp.take_along_axis(coefficients, index[..., None, :], axis=-1)
-    return _Fitted(mean, index, kept)
+    kept = jnp.take_along_axis(coefficients, index[..., None, :, :], axis=-2)
+    return _Fitted(mean, jnp.moveaxis(index, -1, -2), jnp.moveaxis(kept, -1, -3))
 
 
 def _strongest(amplitude, order: int):
-    """Indices [..., order] of the largest values along the last axis, in decreasing order, the
-    lower index first among equals (as lax.top_k).
+    """Indices [..., order, C] of the largest values along axis -2 (the periods of C features), in
+    decreasing order, the lower index first among equals (as lax.top_k).
 
     Up to _STREAMED_ORDER components of up to _STREAMED_PERIODS periods, one pass over the periods
     keeps a sorted list of the best `order` values of every feature: elementwise across features,
     it fuses into one loop, about five times as fast as lax.top_k on the CPU.
     """
-    periods = amplitude.shape[-1]
+    periods = amplitude.shape[-2]
+    features = amplitude.shape[:-2] + amplitude.shape[-1:]
     if order == 0:
-        return jnp.zeros(amplitude.shape[:-1] + (0,), jnp.int32)
+        return jnp.zeros(amplitude.shape[:-2] + (0,) + amplitude.shape[-1:], jnp.int32)
     if order > _STREAMED_ORDER or periods > _STREAMED_PERIODS:
-        return lax.top_k(amplitude, order)[1]
-    best = [jnp.full(amplitude.shape[:-1], -jnp.inf, amplitude.dtype)] * order
-    index = [jnp.zeros(amplitude.shape[:-1], jnp.int32)] * order
+        return jnp.moveaxis(lax.top_k(jnp.moveaxis(amplitude, -2, -1), order)[1], -1, -2)
+    best = [jnp.full(features, -jnp.inf, amplitude.dtype)] * order
+    index = [jnp.zeros(features, jnp.int32)] * order
     for k in range(periods):
-        value = amplitude[..., k]
+        value = amplitude[..., k, :]
         # best is sorted decreasingly, so `above` is False, then True along the list: the value
         # enters where it first beats an entry (strictly, so an equal earlier period stays ahead)
         # and pushes the rest down by one.
         above = [value > b for b in best]
         best, index = zip(*[_insert(above, j, value, k, best, index) for j in range(order)])
-    return jnp.stack(index, axis=-1)
+    return jnp.stack(index, axis=-2)
 
 
 def _insert(above, j, value, k, best, index):
@@ -496,7 +522,7 @@ def _stable_order(key, largest: int):
 
 def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
                   map_balance=None):
-    """function(members [N, C], signal [N, C, 2, K], balance [N, 2, K]) -> pytree of [N, C, ...],
+    """function(members [N, C], signal [N, 2, K, C], balance [N, 2, K]) -> pytree of [N, C, ...],
     for the active features grouped into tiles, a batch of tiles at a time in one compiled loop
     (batches without features are skipped). Returns the pytree as [F, ...] arrays in feature order,
     zero for inactive features.
@@ -511,11 +537,11 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
         members, rows = tiles.members[i], tiles.rows[i]
         signal = (_gather(obs.states, members) == 1).astype(jnp.float32)   # [N, C, T]
         times = jnp.take(obs.times, rows, axis=0, mode="clip")             # [N, T]
-        if obs.group is None:
+        if map_balance is None:
             valid = jnp.take(obs.mask, rows, axis=0, mode="clip")[:, None, :]
             sums = _spectral_sums(jnp.concatenate([signal, valid.astype(jnp.float32)], axis=1),
                                   times, table)
-            return function(members, sums[:, :-1], sums[:, -1])
+            return function(members, sums[..., :-1], sums[..., -1])
         return function(members, _spectral_sums(signal, times, table), map_balance[rows])
 
     shapes = jax.eval_shape(compute, 0)
@@ -547,14 +573,14 @@ def _map_balance(obs: Observations, table: PeriodTable):
     def batch(i):
         rows = lax.dynamic_slice_in_dim(valid, i * per_batch, per_batch)[:, None, :]
         return _spectral_sums(rows, lax.dynamic_slice_in_dim(times, i * per_batch, per_batch),
-                              table)[:, 0]
+                              table)[..., 0]
 
     sums = lax.map(batch, jnp.arange(batches))
     return sums.reshape((batches * per_batch,) + sums.shape[2:])[:maps]
 
 
 def _spectral_sums(weights, times, table: PeriodTable):
-    """sum_t weights[n, r, t] (cos, sin)(w_k times[n, t]) -> [N, R, 2, K], a block of times at a
+    """sum_t weights[n, r, t] (cos, sin)(w_k times[n, t]) -> [N, 2, K, R], a block of times at a
     time (weights are 0 wherever a time is not valid)."""
     steps = times.shape[-1]
     block = min(steps, _TIME_BLOCK)
@@ -571,7 +597,7 @@ def _spectral_sums(weights, times, table: PeriodTable):
         cos, sin = unit_phasor(reduced_angle(t[:, None, :], column))   # [N, K, block]
         phasors = jnp.concatenate([cos, sin], axis=1)
         # HIGHEST: float32 products everywhere (GPUs would otherwise round the inputs to TF32).
-        return jnp.einsum("nrt,njt->nrj", w, phasors, precision=lax.Precision.HIGHEST)
+        return jnp.einsum("njt,nrt->njr", phasors, w, precision=lax.Precision.HIGHEST)
 
     if blocks == 1:
         total = sums(weights, times)
@@ -579,8 +605,9 @@ def _spectral_sums(weights, times, table: PeriodTable):
         w = jnp.moveaxis(weights.reshape(weights.shape[:2] + (blocks, block)), 2, 0)
         t = jnp.moveaxis(times.reshape(times.shape[0], blocks, block), 1, 0)
         total = lax.fori_loop(0, blocks, lambda b, acc: acc + sums(w[b], t[b]),
-                              jnp.zeros(weights.shape[:2] + (2 * len(table.whole),), jnp.float32))
-    return total.reshape(total.shape[:2] + (2, -1))
+                              jnp.zeros((weights.shape[0], 2 * len(table.whole), weights.shape[1]),
+                                        jnp.float32))
+    return total.reshape((total.shape[0], 2, -1, total.shape[-1]))
 
 
 # -- host-side checks ----------------------------------------------------------------------------

@@ -47,7 +47,7 @@ from .._phase import unit_phasor
 from .._time import bucket
 from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
-from .fremen import _coefficients as fremen_coefficients
+from .fremen import stats_coefficients as fremen_coefficients
 from .fremen import default_periods, fremen
 
 INITIAL_CAPACITY = 128
@@ -352,7 +352,7 @@ def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kern
     features = len(hits)
     observations = Observations(hits.astype(jnp.int8), centred, valid, None)
     stats = fremen_kernel.update(fremen_kernel.init(features), observations)
-    power = jnp.sum(fremen_coefficients(*stats) ** 2, axis=1)  # [F, candidates], longest first
+    power = jnp.sum(fremen_coefficients(stats) ** 2, axis=1)  # [F, candidates], longest first
     if groups is not None:
         power = jax.ops.segment_sum(power, groups, num_segments=features)[groups]
     # top_k puts the lower index (the longer period) first among equal powers, as FreMEn does.
