@@ -544,14 +544,16 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
             return function(members, sums[..., :-1], sums[..., -1])
         return function(members, _spectral_sums(signal, times, table), map_balance[rows])
 
-    shapes = jax.eval_shape(compute, 0)
+    # Only the batches that hold features run (a loop of `used` steps); the rest stay zero.
+    batches = tiles.members.shape[0]
+    empty = jax.tree_util.tree_map(lambda a: jnp.zeros((batches,) + a.shape, a.dtype),
+                                   jax.eval_shape(compute, 0))
 
-    def batch(i):
-        return lax.cond(i < tiles.used, compute,
-                        lambda _: jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
-                                                         shapes), i)
+    def batch(i, stacked):
+        return jax.tree_util.tree_map(lambda whole, part: whole.at[i].set(part), stacked,
+                                      compute(i))
 
-    stacked = lax.map(batch, jnp.arange(tiles.members.shape[0]))
+    stacked = lax.fori_loop(0, tiles.used, batch, empty)
     features = obs.states.shape[0]
 
     def in_feature_order(a):
