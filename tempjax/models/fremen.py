@@ -10,9 +10,11 @@ state's exact integer reference. Phases are reduced modulo each period before an
 trigonometry (tempjax._phase), so epoch clocks lose nothing.
 
 Kernels: a tile is a set of feature rows that share one row of times. Map layout: up to 256
-features of one local map, whose phasors [K, T] are computed once and enter a [features, T] x
-[T, 2K] product; the per-map sums e^{jwt} are computed once per map, and a feature never matched
-needs no tile row at all. Event layout: a single feature, one phasor per observation and period.
+features of one local map, whose phasors [K, T] are computed once and enter a [2K, T] x
+[T, features] product (periods-major, so every later stage runs along contiguous features); a
+feature never matched needs no tile row at all. The sums e^{jwt} come from one more row of the same
+product (the tile's mask), or, where every feature needs them (`update`), once per map. Event
+layout: a single feature, one phasor per observation and period.
 Batches of tiles run inside one compiled loop, so no [F, T, K] array ever exists, and the
 memory-lean `fremen_fit_predict` / `fremen_components(model, history)` keep only the selected
 components of every tile, never the [F, K] statistics.
@@ -528,8 +530,8 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
     zero for inactive features.
 
     signal is sum x e^{jwt} of each feature; balance is sum e^{jwt} of the tile's times: from the
-    tile's mask row in the event layout, `map_balance` [G, 2, K] of the tile's map in the map
-    layout.
+    tile's mask row, one more row of the product, or `map_balance` [G, 2, K] of the tile's map
+    where given (map layout).
     """
     tiles = _tiles(obs, active)
 
