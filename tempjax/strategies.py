@@ -485,7 +485,9 @@ class _Batch(NamedTuple):
         # One more map for the padding features; the map count is bucketed too.
         total = bucket(count + 1)
         pad = padded - width
-        rows = np.pad(rows, ((0, 0), (0, pad)))
+        # Distinct scores in the padding map: ties there would cost a pass breaking them by index.
+        rows = np.concatenate([rows, np.broadcast_to(np.arange(pad).astype(rows.dtype),
+                                                     (len(rows), pad))], axis=1)
         if group_array.ndim == 1:
             group_array = np.pad(group_array, (0, pad), constant_values=total - 1)
         else:
