@@ -30,6 +30,9 @@ def check_finite(name: str, array: np.ndarray, where: np.ndarray | None = None) 
     """Raise if any entry of `array` (restricted to `where`) is NaN or infinite."""
     if not np.issubdtype(array.dtype, np.floating):
         return
+    # Two reductions, no temporaries: NaN propagates through min and max, infinities reach them.
+    if array.size == 0 or (np.isfinite(array.min()) and np.isfinite(array.max())):
+        return
     bad = ~np.isfinite(array)
     if where is not None:
         bad &= where

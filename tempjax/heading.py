@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
+from ._aligned import padded_on_device
 from ._time import bucket
 
 
@@ -69,11 +70,11 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
     # similar size share one compilation.
     shape = dx.shape
     count, width = int(np.prod(shape[:-1], dtype=np.int64)), shape[-1]
-    padding = ((0, _row_bucket(count) - count), (0, bucket(width) - width))
-    padded_dx = jnp.pad(dx.reshape(count, width), padding)
-    padded_mask = jnp.pad(mask.reshape(count, width), padding)
-    padded_rows = rows if rows.groups is None else Rows(jnp.pad(rows.groups, padding[1]),
-                                                        rows.count)
+    padded_shape = (_row_bucket(count), bucket(width))
+    padded_dx = padded_on_device(dx.reshape(count, width), padded_shape)
+    padded_mask = padded_on_device(mask.reshape(count, width), padded_shape)
+    padded_rows = rows if rows.groups is None else Rows(
+        jnp.pad(rows.groups, (0, padded_shape[1] - width)), rows.count)
     result = _vote_compiled(padded_dx, padded_mask, padded_rows, settings)
     per_map = rows.maps_shape(shape)
     return Vote(result.shift[:count].reshape(per_map), result.winner[:count].reshape(per_map),
@@ -197,7 +198,7 @@ def _concrete(value) -> bool:
 
 
 def checked_matches(dx, mask):
-    """(dx float32, mask bool) checked on the host where concrete."""
+    """(dx float32, mask bool) checked on the host where concrete (then numpy arrays)."""
     if _concrete(dx):
         dx = _checks.as_numeric("dx", dx)
         if dx.ndim == 0:
@@ -208,7 +209,8 @@ def checked_matches(dx, mask):
             mask = _checks.as_mask("mask", mask, dx.shape)
         if _concrete(mask):
             _checks.check_finite("dx", dx, where=mask)
-        return jnp.asarray(dx, jnp.float32), jnp.asarray(mask, bool)
+            return np.asarray(dx, np.float32), np.asarray(mask, bool)
+        return jnp.asarray(dx, jnp.float32), mask.astype(bool)
     if mask is None:
         mask = jnp.ones(dx.shape, bool)
     if tuple(mask.shape) != tuple(dx.shape):

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _checks
+from ._aligned import aligned_zeros
 from ._time import as_origin, bucket, earliest, to_absolute, to_offsets
 
 KEYPOINT_FIELDS = ("x", "y", "size", "angle", "response", "octave")
@@ -62,16 +63,16 @@ class History:
         padded_features = bucket(features)
         padded_rows = padded_features if feature_map is None else bucket(rows)
         padded_steps = bucket(steps)
-        padded_states = _aligned_zeros((padded_features, padded_steps), np.int8)
-        padded_offsets = _aligned_zeros((padded_rows, padded_steps), np.float32)
-        padded_mask = _aligned_zeros((padded_rows, padded_steps), np.bool_)
+        padded_states = aligned_zeros((padded_features, padded_steps), np.int8)
+        padded_offsets = aligned_zeros((padded_rows, padded_steps), np.float32)
+        padded_mask = aligned_zeros((padded_rows, padded_steps), np.bool_)
         feature_mask = mask if feature_map is None else mask[feature_map]
         np.copyto(padded_states[:features, :steps], states, where=feature_mask)
         np.copyto(padded_offsets[:rows, :steps], offsets, where=mask)
         padded_mask[:rows, :steps] = mask
         padded_group = None
         if feature_map is not None:
-            padded_group = _aligned_zeros((padded_features,), np.int32)
+            padded_group = aligned_zeros((padded_features,), np.int32)
             padded_group[:features] = feature_map
         self._padded = Observations(padded_states, padded_offsets, padded_mask, padded_group)
         self._states = padded_states[:features, :steps]
@@ -347,15 +348,6 @@ def pad_observations(obs: Observations, num_features: int) -> Observations:
     mask = np.pad(obs.mask, ((0, padded_rows - rows), (0, extra_steps)))
     group = None if obs.group is None else np.pad(obs.group, (0, num_features - features))
     return Observations(states, times, mask, group)
-
-
-def _aligned_zeros(shape: tuple, dtype, alignment: int = 64) -> np.ndarray:
-    """Zeros whose data starts on an `alignment`-byte boundary (XLA adopts such host arrays)."""
-    dtype = np.dtype(dtype)
-    size = int(np.prod(shape)) * dtype.itemsize
-    raw = np.zeros(size + alignment, np.uint8)
-    start = -raw.ctypes.data % alignment
-    return raw[start:start + size].view(dtype).reshape(shape)
 
 
 def _same(a, b) -> bool:

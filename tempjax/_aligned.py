@@ -1,0 +1,22 @@
+"""Host arrays the device adopts without a copy on the CPU."""
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+
+def aligned_zeros(shape: tuple, dtype, alignment: int = 64) -> np.ndarray:
+    """Zeros whose data starts on an `alignment`-byte boundary (XLA adopts such host arrays)."""
+    dtype = np.dtype(dtype)
+    size = int(np.prod(shape)) * dtype.itemsize
+    raw = np.zeros(size + alignment, np.uint8)
+    start = -raw.ctypes.data % alignment
+    return raw[start:start + size].view(dtype).reshape(shape)
+
+
+def padded_on_device(array: np.ndarray, shape: tuple) -> jax.Array:
+    """`array` zero-padded at the end of every axis to `shape`, on the device: one host copy,
+    which a CPU device adopts (padding on the device would copy twice more)."""
+    buffer = aligned_zeros(shape, array.dtype)
+    buffer[tuple(slice(0, n) for n in array.shape)] = array
+    return jax.device_put(buffer)
