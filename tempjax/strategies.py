@@ -6,9 +6,10 @@ Leading axes are independent batches (e.g. visits or configurations); `n` may di
 
 Per-map selection is a segmented radix select, not a sort: scores become order-preserving unsigned
 keys and every map's threshold key is fixed digit by digit from the top, with one histogram
-(a scatter-add over all features) per digit. That is O(F) per digit with no padding to the largest
-map; ties at a map's threshold are then broken by the index with the same select on index keys,
-only when some map needs it.
+(a scatter-add over all features) per digit, until every map needs all or none of the keys that
+share the digits found so far. That is O(F) per digit with no padding to the largest map; ties at a
+map's threshold are then broken by the index with the same select on index keys, only when some
+map needs it.
 
 On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
 [0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
@@ -305,12 +306,24 @@ def _segments(shape, groups, num_groups: int) -> _Segments:
         return _Segments(ids, rows, jnp.full((rows, 1), width, jnp.int32), width)
     ids = (row * num_groups + groups).reshape(-1)
     if groups.ndim == 1:
-        sizes = jax.ops.segment_sum(jnp.ones(width, jnp.int32), groups, num_groups)
-        sizes = jnp.broadcast_to(sizes, (rows, num_groups))
+        sizes = jnp.broadcast_to(_group_sizes(groups, num_groups), (rows, num_groups))
     else:
         sizes = jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, rows * num_groups)
         sizes = sizes.reshape(rows, num_groups)
     return _Segments(ids, rows * num_groups, sizes, width)
+
+
+def _group_sizes(groups: jax.Array, num_groups: int) -> jax.Array:
+    """Features of every group [G] int32: by binary search where the groups are sorted (as a
+    route lists its maps feature after feature), else by a scatter-add."""
+    def searched():
+        bounds = jnp.searchsorted(groups, jnp.arange(num_groups + 1, dtype=groups.dtype))
+        return jnp.diff(bounds).astype(jnp.int32)
+
+    def counted():
+        return jax.ops.segment_sum(jnp.ones(groups.shape, jnp.int32), groups, num_groups)
+
+    return lax.cond(jnp.all(groups[1:] >= groups[:-1]), searched, counted)
 
 
 def _per_feature(values: jax.Array, segments: _Segments) -> jax.Array:
@@ -350,10 +363,14 @@ def _digit_bits(elements: int, segments: int) -> int:
 
 def _threshold(keys, segments: _Segments, active, want, key_bits: int | None = None):
     """Per segment the want-th largest key among its `active` features (radix select, top digit
-    first, one pass of a loop per digit). Returns (threshold [S], remaining [S]: how many features
-    equal to the threshold are needed to make `want`, equal [S]: how many active features equal
-    it). want [R, G] must not exceed the active features of its segment; want 0 gives remaining 0.
-    key_bits: the keys are below 2**key_bits (default: all bits of their type)."""
+    first, one pass of a loop per digit), to the precision needed: the loop stops once every
+    segment needs either all or none of its active keys that share the digits found so far.
+
+    Returns (threshold [S], remaining [S], equal [S], low): the keys' bits from `low` up are
+    fixed, and among the active features whose key agrees with `threshold` on them (`equal` of
+    them), `remaining` are needed to make `want` (all of them or none where low > 0). want [R, G]
+    must not exceed the active features of its segment; want 0 gives remaining 0. key_bits: the
+    keys are below 2**key_bits (default: all bits of their type)."""
     total_bits = keys.dtype.itemsize * 8
     digit = _digit_bits(keys.shape[0], segments.count)
     key_bits = total_bits if key_bits is None else key_bits
@@ -362,8 +379,8 @@ def _threshold(keys, segments: _Segments, active, want, key_bits: int | None = N
     outside = segments.count * radix
     ones = jnp.asarray(np.iinfo(keys.dtype).max, keys.dtype)
 
-    def one_digit(index, carry):
-        prefix, remaining, _ = carry
+    def one_digit(carry):
+        index, prefix, remaining, _, _ = carry
         low = (passes - 1 - index) * digit
         high = low + digit
         # Only keys whose bits above this digit equal the prefix found so far take part.
@@ -376,11 +393,16 @@ def _threshold(keys, segments: _Segments, active, want, key_bits: int | None = N
         chosen, above, equal = _choose_digit(histogram.reshape(segments.count, radix),
                                              remaining, digit)
         prefix = prefix | (chosen.astype(keys.dtype) << low.astype(keys.dtype))
-        return prefix, remaining - above, equal
+        remaining = remaining - above
+        settled = jnp.all((equal == remaining) | (remaining == 0))
+        return index + 1, prefix, remaining, equal, settled
 
-    start = (jnp.zeros(segments.count, keys.dtype), want.reshape(-1).astype(jnp.int32),
-             jnp.zeros(segments.count, jnp.int32))
-    return lax.fori_loop(0, passes, one_digit, start)
+    start = (jnp.int32(0), jnp.zeros(segments.count, keys.dtype),
+             want.reshape(-1).astype(jnp.int32), jnp.zeros(segments.count, jnp.int32),
+             jnp.bool_(False))
+    done, prefix, remaining, equal, _ = lax.while_loop(
+        lambda carry: (carry[0] < passes) & ~carry[4], one_digit, start)
+    return prefix, remaining, equal, (passes - done) * digit
 
 
 def _choose_digit(histogram, remaining, width: int):
@@ -406,20 +428,20 @@ def _choose_bin(counts, remaining):
 def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
     """[R F] bool: the `want` [R, G] largest keys of every segment; keys equal to a segment's
     threshold are all kept where `ties` (a bool, may be traced), else the lower indices first."""
-    threshold, remaining, equal = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
-    threshold_f = _per_feature(threshold, segments)
-    at_threshold = keys == threshold_f
-    tie = at_threshold & (_per_feature(remaining, segments) > 0)
-
+    threshold, remaining, equal, low = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
+    above, at_threshold = _compared(keys, threshold, low, segments)
     needed = _per_feature(remaining, segments)
+    tie = at_threshold & (needed > 0)
 
     def lower_indices_first():
         # Among the ties of a segment, the `remaining` smallest positions in the row.
         position = jnp.arange(keys.shape[0], dtype=jnp.int32) % segments.width
         index_bits = max(int(segments.width - 1).bit_length(), 1)
         index_keys = (segments.width - 1 - position).astype(jnp.uint32)
-        cut, _, _ = _threshold(index_keys, segments, tie, remaining, index_bits)
-        return tie & (index_keys >= _per_feature(cut, segments))
+        cut, cut_remaining, _, cut_low = _threshold(index_keys, segments, tie, remaining,
+                                                    index_bits)
+        later, at_cut = _compared(index_keys, cut, cut_low, segments)
+        return tie & (later | (at_cut & (_per_feature(cut_remaining, segments) > 0)))
 
     def lower_indices_first_contiguous():
         # Maps stored feature after feature (as routes are): a tie's rank is the number of ties
@@ -434,7 +456,17 @@ def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
     contiguous = jnp.all(segments.ids[1:] >= segments.ids[:-1])
     broken = lax.cond(partial, lambda: lax.cond(contiguous, lower_indices_first_contiguous,
                                                 lower_indices_first), lambda: tie)
-    return (keys > threshold_f) | jnp.where(ties, at_threshold, broken)
+    # With every bit fixed (low 0), ties keeps all keys equal to the threshold; a threshold fixed
+    # to fewer bits needs all of its keys or none (`tie`).
+    return above | jnp.where(jnp.asarray(ties) & (low == 0), at_threshold, broken)
+
+
+def _compared(keys, threshold, low, segments: _Segments):
+    """(above, at) [R F]: keys above their segment's threshold, and equal to it, on the bits from
+    `low` up."""
+    shift = low.astype(keys.dtype)
+    truncated, per_feature = keys >> shift, _per_feature(threshold, segments) >> shift
+    return truncated > per_feature, truncated == per_feature
 
 
 # -- validation ---------------------------------------------------------------------------------

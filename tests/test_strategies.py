@@ -63,6 +63,10 @@ def test_n_best_is_the_per_map_top_n_with_ties_to_the_lower_index(case, n):
     scores, groups, num_groups = case
     keep = np.asarray(S.n_best(scores, n, groups, num_groups))
     np.testing.assert_array_equal(keep, reference_n_best(scores, n, groups))
+    # The same maps listed map after map (sorted groups, some ids unused): the layout of a route.
+    order = np.argsort(groups, kind="stable")
+    listed = np.asarray(S.n_best(scores[order], n, groups[order], num_groups))
+    np.testing.assert_array_equal(listed, reference_n_best(scores[order], n, groups[order]))
 
 
 @settings(max_examples=100, deadline=None)
