@@ -230,6 +230,21 @@ def test_fit_predict_equals_fit_then_predict_and_compiles_once(layout):
     assert tj.models.fremen_fit_predict(model, second, queries[0]).shape == (50,)
 
 
+@pytest.mark.parametrize("layout", ["maps", "events"])
+def test_fit_predict_of_order_zero_is_the_clipped_mean(layout):
+    rng = np.random.default_rng(6)
+    history = tj.History.from_maps(np.sort(rng.integers(0, 86400, (3, 20)), axis=1),
+                                   rng.integers(-1, 2, (12, 20)), rng.integers(0, 3, 12))
+    if layout == "events":
+        history = tj.History.from_events(history.times, history.states)
+    model = tj.models.fremen(order=0)
+    scores = np.asarray(tj.models.fremen_fit_predict(model, history, [1e5, 2e5]))
+    positives = ((history.states == 1) & history.mask).sum(axis=1)
+    mean = np.clip(positives / history.mask.sum(axis=1), 0.01, 0.99)
+    np.testing.assert_allclose(scores, np.stack([mean, mean], axis=1), atol=1e-6)
+    assert tj.models.fremen_components(model, history).periods.shape == (12, 0)
+
+
 @pytest.mark.parametrize("largest", [6, 2 ** 23])   # packed 32-bit sort; too wide for it
 def test_tiles_order_features_stably_by_key(largest):
     rng = np.random.default_rng(4)

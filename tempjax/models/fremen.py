@@ -559,7 +559,7 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
     features = obs.states.shape[0]
 
     def in_feature_order(a):
-        a = a.reshape((-1,) + a.shape[3:])
+        a = a.reshape((int(np.prod(a.shape[:3])),) + a.shape[3:])  # explicit: [..., 0] at order 0
         return a[:features] if tiles.slot is None else _gather(a, tiles.slot)
 
     return jax.tree_util.tree_map(in_feature_order, stacked)
