@@ -290,12 +290,14 @@ def parse(text: str) -> Strategy:
 
 class _Segments(NamedTuple):
     """Row x map as one segment id per feature. ids: [R F] int32; count: R x G segments (static);
-    sizes: [R, G] int32 features of every segment; width: F (static)."""
+    sizes: [R, G] int32 features of every segment; width: F (static); listed: bool scalar, the
+    segments are listed one after the other (ids never decrease, as a route lists its maps)."""
 
     ids: jax.Array
     count: int
     sizes: jax.Array
     width: int
+    listed: jax.Array
 
 
 def _segments(shape, groups, num_groups: int) -> _Segments:
@@ -303,19 +305,22 @@ def _segments(shape, groups, num_groups: int) -> _Segments:
     row = jnp.arange(rows, dtype=jnp.int32)[:, None]
     if groups is None:
         ids = jnp.broadcast_to(row, shape).reshape(-1)
-        return _Segments(ids, rows, jnp.full((rows, 1), width, jnp.int32), width)
+        return _Segments(ids, rows, jnp.full((rows, 1), width, jnp.int32), width, jnp.bool_(True))
     ids = (row * num_groups + groups).reshape(-1)
     if groups.ndim == 1:
-        sizes = jnp.broadcast_to(_group_sizes(groups, num_groups), (rows, num_groups))
+        # Every row's ids are its groups plus row x G: listed exactly where the groups are sorted.
+        listed = jnp.all(groups[1:] >= groups[:-1])
+        sizes = jnp.broadcast_to(_group_sizes(groups, num_groups, listed), (rows, num_groups))
     else:
+        listed = jnp.all(ids[1:] >= ids[:-1])
         sizes = jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, rows * num_groups)
         sizes = sizes.reshape(rows, num_groups)
-    return _Segments(ids, rows * num_groups, sizes, width)
+    return _Segments(ids, rows * num_groups, sizes, width, listed)
 
 
-def _group_sizes(groups: jax.Array, num_groups: int) -> jax.Array:
-    """Features of every group [G] int32: by binary search where the groups are sorted (as a
-    route lists its maps feature after feature), else by a scatter-add."""
+def _group_sizes(groups: jax.Array, num_groups: int, listed: jax.Array) -> jax.Array:
+    """Features of every group [G] int32: by binary search where the groups are `listed` in
+    order, else by a scatter-add."""
     def searched():
         bounds = jnp.searchsorted(groups, jnp.arange(num_groups + 1, dtype=groups.dtype))
         return jnp.diff(bounds).astype(jnp.int32)
@@ -323,7 +328,7 @@ def _group_sizes(groups: jax.Array, num_groups: int) -> jax.Array:
     def counted():
         return jax.ops.segment_sum(jnp.ones(groups.shape, jnp.int32), groups, num_groups)
 
-    return lax.cond(jnp.all(groups[1:] >= groups[:-1]), searched, counted)
+    return lax.cond(listed, searched, counted)
 
 
 def _per_feature(values: jax.Array, segments: _Segments) -> jax.Array:
@@ -453,8 +458,7 @@ def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
         return tie & (before - before[start] < needed)
 
     partial = jnp.any((equal > remaining) & (remaining > 0)) & ~jnp.asarray(ties)
-    contiguous = jnp.all(segments.ids[1:] >= segments.ids[:-1])
-    broken = lax.cond(partial, lambda: lax.cond(contiguous, lower_indices_first_contiguous,
+    broken = lax.cond(partial, lambda: lax.cond(segments.listed, lower_indices_first_contiguous,
                                                 lower_indices_first), lambda: tie)
     # With every bit fixed (low 0), ties keeps all keys equal to the threshold; a threshold fixed
     # to fewer bits needs all of its keys or none (`tie`).
