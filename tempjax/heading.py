@@ -12,13 +12,15 @@ giving the map of every feature (the map layout of a History: no padding to the 
 """
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
-from . import _checks
+from . import _checks, _native
 from ._aligned import padded_on_device
 from ._time import bucket
 
@@ -154,6 +156,25 @@ class Rows:
 
 def vote(dx: jax.Array, mask: jax.Array, rows: Rows, settings: VoteSettings) -> Vote:
     """`histogram_vote` on device arrays (dx float32, mask bool, both [..., K] or [..., F])."""
+    if not _native.available():
+        return _vote_xla(dx, mask, rows, settings)
+    return lax.platform_dependent(dx, mask, rows, cpu=partial(_vote_native, settings=settings),
+                                  default=partial(_vote_xla, settings=settings))
+
+
+def _vote_native(dx, mask, rows: Rows, settings: VoteSettings) -> Vote:
+    """The vote by the C++ kernel: one pass for the histograms, one for the inliers and the
+    mean. XLA:CPU runs the scatter-add of `_vote_xla` one element at a time, with bounds checks."""
+    shape, maps_shape = dx.shape, rows.maps_shape(dx.shape)
+    width = shape[-1]
+    groups = jnp.zeros(width, jnp.int32) if rows.groups is None else rows.groups
+    shift, winner, histogram, inliers = _native.vote(
+        dx.reshape(-1, width), mask.reshape(-1, width), groups, rows.count, *settings)
+    return Vote(shift.reshape(maps_shape), winner.reshape(maps_shape),
+                histogram.reshape(maps_shape + (settings.bins,)), inliers.reshape(shape))
+
+
+def _vote_xla(dx, mask, rows: Rows, settings: VoteSettings) -> Vote:
     bins, width = settings.bins, np.float32(settings.bin_width)
     centre_bin = bins // 2
     index = jnp.floor((dx + width / np.float32(2.0)) / width) + centre_bin

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks
+from . import _checks, _native
 from ._time import bucket
 
 KINDS = ("all", "n_best", "quantile", "monte_carlo")
@@ -151,14 +151,58 @@ def _perturbed(scores, key, segments: _Segments, eps: float):
     draw without replacement."""
     flat = scores.reshape(-1).astype(jnp.float32)
     finite = jnp.isfinite(flat)
-    lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids, segments.count)
+    lowest = _segment_min(jnp.where(finite, flat, jnp.inf), segments)
     weights = jnp.where(finite, flat - _per_feature(lowest, segments) + np.float32(eps),
                         jnp.where(flat == jnp.inf, jnp.inf, 0.0))
     # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
     # changes the draw of a feature.
     rows, width = scores.shape
-    noise = jax.random.gumbel(key, (rows, bucket(width)), jnp.float32)[:, :width]
+    noise = _gumbel(key, (rows, bucket(width)))[:, :width]
     return jnp.log(weights) + noise.reshape(-1)
+
+
+def _segment_min(values, segments: _Segments):
+    """[R G] the smallest of `values` [R F] in every segment (+inf where empty)."""
+    def xla(values):
+        return jax.ops.segment_min(values, segments.ids, segments.count)
+
+    if not _native.available():
+        return xla(values)
+    return lax.platform_dependent(values, default=xla, cpu=lambda values: _native.segment_min(
+        values, segments.ids, segments.sizes.reshape(-1), segments.listed))
+
+
+def _gumbel(key, shape) -> jax.Array:
+    """float32 standard Gumbel noise: `jax.random.gumbel(key, shape)` (its default 'low' mode),
+    from bits drawn by the C++ kernel where it can draw jax.random's own (XLA:CPU runs the
+    threefry hash in a loop, 4x slower)."""
+    key_data = _threefry_key_data(key)
+    if key_data is None or not _native.available():
+        bits = jax.random.bits(key, shape, jnp.uint32)
+    else:
+        bits = lax.platform_dependent(
+            key_data, cpu=lambda data: _native.threefry_bits(data, shape),
+            default=lambda data: jax.random.bits(key, shape, jnp.uint32))
+    # jax.random.uniform(key, shape, minval=tiny, maxval=1.0), then -log(-log(u)).
+    tiny = jnp.float32(np.finfo(np.float32).tiny)
+    floats = lax.bitcast_convert_type((bits >> 9) | np.uint32(0x3F800000), jnp.float32) - 1.0
+    uniform = lax.max(tiny, floats * (jnp.float32(1.0) - tiny) + tiny)
+    return -jnp.log(-jnp.log(uniform))
+
+
+def _threefry_key_data(key):
+    """The two uint32 words of a threefry2x32 key whose bits jax.random draws as the C++ kernel
+    does (jax_threefry_partitionable), else None."""
+    if not jax.config.jax_threefry_partitionable:
+        return None
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if str(jax.random.key_impl(key)) != "threefry2x32" or key.shape:
+            return None
+        return jax.random.key_data(key)
+    if key.dtype == jnp.uint32 and key.shape == (2,) and (
+            jax.config.jax_default_prng_impl == "threefry2x32"):
+        return key  # a raw key (jax.random.PRNGKey)
+    return None
 
 
 # -- strategies as values ---------------------------------------------------------------------------
@@ -433,6 +477,22 @@ def _choose_bin(counts, remaining):
 def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
     """[R F] bool: the `want` [R, G] largest keys of every segment; keys equal to a segment's
     threshold are all kept where `ties` (a bool, may be traced), else the lower indices first."""
+    if keys.dtype != jnp.uint32 or not _native.available():
+        return _keep_xla(keys, segments, want, ties)
+
+    def native(keys, want, ties):
+        return _native.keep(keys, segments.ids, want.reshape(-1), segments.sizes.reshape(-1),
+                            segments.listed, ties)
+
+    def xla(keys, want, ties):
+        return _keep_xla(keys, segments, want, ties)
+
+    return lax.platform_dependent(keys, want, jnp.asarray(ties), cpu=native, default=xla)
+
+
+def _keep_xla(keys, segments: _Segments, want, ties) -> jax.Array:
+    """`_keep` by the radix select of this module (the C++ kernel does the same per segment, in
+    cache, one bit at a time)."""
     threshold, remaining, equal, low = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
     above, at_threshold = _compared(keys, threshold, low, segments)
     needed = _per_feature(remaining, segments)

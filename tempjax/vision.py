@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from . import _checks
+from ._cache import default_cache_folder
 from ._progress import progress
 from .history import KEYPOINT_FIELDS
 
@@ -160,15 +161,6 @@ def _detect(image: np.ndarray, settings: FeatureSettings) -> ImageFeatures:
     points = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response, k.octave) for k in keypoints],
                       np.float64)
     return ImageFeatures(points, np.ascontiguousarray(descriptors, dtype))
-
-
-def default_cache_folder() -> Path:
-    """$TEMPJAX_CACHE, else $XDG_CACHE_HOME/tempjax, else ~/.cache/tempjax."""
-    configured = os.environ.get("TEMPJAX_CACHE")
-    if configured:
-        return Path(configured)
-    base = os.environ.get("XDG_CACHE_HOME")
-    return (Path(base) if base else Path.home() / ".cache") / "tempjax"
 
 
 class FeatureCache:

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from .. import _checks
+from .. import _checks, _native
 from ..history import Observations
 from .base import Kernel, TemporalModel, make_model
 
@@ -79,8 +79,8 @@ def _row_weights(times: jax.Array, mask: jax.Array, tau: float):
 
 def _weighted_by_group(row_weights: jax.Array, group: jax.Array, states: jax.Array) -> jax.Array:
     """sum_t row_weights[group[f], t] * states[f, t] for every feature f: [F] float32."""
-    return lax.platform_dependent(row_weights, group, states, cpu=_weighted_in_blocks,
-                                  default=_weighted_gathered)
+    cpu = _native.weighted_by_group if _native.available() else _weighted_in_blocks
+    return lax.platform_dependent(row_weights, group, states, cpu=cpu, default=_weighted_gathered)
 
 
 def _weighted_gathered(row_weights, group, states):
@@ -89,9 +89,10 @@ def _weighted_gathered(row_weights, group, states):
 
 
 def _weighted_in_blocks(row_weights, group, states):
-    """`_weighted_gathered` for XLA:CPU, which evaluates a gather fused into a reduction element by
-    element (and whole, `row_weights[group]` is an [F, T] float array, 4 bytes per state). A block
-    of features at a time: gather its weight rows, multiply by the states, reduce, all in cache."""
+    """`_weighted_gathered` for XLA:CPU where the C++ kernel is not available. XLA:CPU evaluates
+    a gather fused into a reduction element by element (and whole, `row_weights[group]` is an
+    [F, T] float array, 4 bytes per state). A block of features at a time: gather its weight
+    rows, multiply by the states, reduce, all in cache."""
     def block(block_group, block_states):
         weights = lax.optimization_barrier(row_weights[block_group])
         return _row_sum(weights * block_states)

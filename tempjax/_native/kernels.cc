@@ -1,0 +1,528 @@
+// CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
+// states (sliding average), the histogram vote, the per-map selection of the strategies and
+// jax.random's threefry bits (Monte-Carlo noise). Called from compiled JAX code through the XLA
+// FFI; each computes what its pure-JAX counterpart computes (tempjax/models/sliding.py,
+// tempjax/heading.py, tempjax/strategies.py), which serves other platforms and machines without
+// a C++ compiler.
+#include <algorithm>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <limits>
+#include <memory>
+#include <mutex>
+#include <utility>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// Runs body(begin, end) over [0, count) split into one chunk per thread of XLA's intra-op pool
+// (the caller's thread takes the last), and returns when all chunks are done.
+template <typename Body>
+void ParallelFor(ffi::ThreadPool& pool, int64_t count, int64_t min_chunk, const Body& body) {
+  const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
+  const int64_t chunks =
+      std::max<int64_t>(std::min(threads, count / std::max<int64_t>(min_chunk, 1)), 1);
+  if (chunks == 1) {
+    body(0, count);
+    return;
+  }
+  std::mutex mutex;
+  std::condition_variable finished;
+  int64_t pending = chunks - 1;
+  const int64_t step = (count + chunks - 1) / chunks;
+  for (int64_t chunk = 0; chunk + 1 < chunks; ++chunk) {
+    pool.Schedule([&, chunk] {
+      body(chunk * step, std::min(count, (chunk + 1) * step));
+      std::lock_guard<std::mutex> lock(mutex);
+      if (--pending == 0) finished.notify_one();
+    });
+  }
+  body((chunks - 1) * step, count);
+  std::unique_lock<std::mutex> lock(mutex);
+  finished.wait(lock, [&] { return pending == 0; });
+}
+
+float WeightedRow(const float* weights, const int8_t* states, int64_t steps) {
+  int64_t step = 0;
+  float total = 0.0f;
+#if defined(__AVX512F__)
+  __m512 low = _mm512_setzero_ps(), high = _mm512_setzero_ps();
+  for (; step + 32 <= steps; step += 32) {
+    const __m128i* bytes = reinterpret_cast<const __m128i*>(states + step);
+    low = _mm512_fmadd_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(bytes))),
+                          _mm512_loadu_ps(weights + step), low);
+    high = _mm512_fmadd_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(_mm_loadu_si128(bytes + 1))),
+                           _mm512_loadu_ps(weights + step + 16), high);
+  }
+  total = _mm512_reduce_add_ps(_mm512_add_ps(low, high));
+#endif
+  // Without AVX-512, and for what it left: independent partial sums, which compilers vectorise.
+  float partial[16] = {0.0f};
+  for (; step + 16 <= steps; step += 16)
+    for (int lane = 0; lane < 16; ++lane)
+      partial[lane] += weights[step + lane] * static_cast<float>(states[step + lane]);
+  for (float value : partial) total += value;
+  for (; step < steps; ++step) total += weights[step] * static_cast<float>(states[step]);
+  return total;
+}
+
+// out[f] = sum_t weights[group[f], t] * states[f, t]; a group beyond the last row of weights is
+// clamped to it, as XLA clamps gather indices (callers give groups in [0, M)).
+ffi::Error WeightedByGroup(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> weights,
+                           ffi::Buffer<ffi::S32> group, ffi::Buffer<ffi::S8> states,
+                           ffi::ResultBuffer<ffi::F32> out) {
+  const auto shape = states.dimensions();
+  if (shape.size() != 2 || weights.dimensions().size() != 2 ||
+      weights.dimensions()[1] != shape[1] || group.dimensions().size() != 1 ||
+      group.dimensions()[0] != shape[0])
+    return ffi::Error::InvalidArgument(
+        "weighted_by_group: weights [M, T], group [F], states [F, T]");
+  const int64_t features = shape[0], steps = shape[1];
+  const int64_t groups = weights.dimensions()[0];
+  const float* weight_rows = weights.typed_data();
+  const int32_t* feature_group = group.typed_data();
+  const int8_t* state_rows = states.typed_data();
+  float* result = out->typed_data();
+  if (groups == 0) {
+    std::fill(result, result + features, 0.0f);
+    return ffi::Error::Success();
+  }
+  ParallelFor(pool, features, 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t feature = begin; feature < end; ++feature) {
+      const int64_t row = std::clamp<int64_t>(feature_group[feature], 0, groups - 1);
+      result[feature] = WeightedRow(weight_rows + row * steps, state_rows + feature * steps, steps);
+    }
+  });
+  return ffi::Error::Success();
+}
+
+// Splits [0, count) into `chunks` ranges for ParallelFor-style work: range `chunk`.
+inline std::pair<int64_t, int64_t> Range(int64_t count, int64_t chunks, int64_t chunk) {
+  const int64_t step = (count + chunks - 1) / chunks;
+  return {std::min(count, chunk * step), std::min(count, (chunk + 1) * step)};
+}
+
+// body(chunk) for chunk in [0, chunks), spread over XLA's intra-op pool.
+template <typename Body>
+void ForEachChunk(ffi::ThreadPool& pool, int64_t chunks, const Body& body) {
+  ParallelFor(pool, chunks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t chunk = begin; chunk < end; ++chunk) body(chunk);
+  });
+}
+
+struct VoteRule {
+  int32_t bins, centre_bin;
+  float bin_width, half, centre, last, tolerance;
+
+  // The bin of a shift as tempjax.heading computes it: floor, then clip (NaN to bin 0).
+  int32_t Bin(float dx) const {
+    const float position = std::floor((dx + half) / bin_width) + centre;
+    const float clipped = std::min(std::max(position, 0.0f), last);
+    return position == position ? static_cast<int32_t>(clipped) : 0;
+  }
+};
+
+// Adds the matches of columns [begin, end) of one row to counts [maps * bins + 1] (the last
+// slot takes the entries that are not matches, so the loop has no branch). Consecutive matches
+// of a map mostly fall into one bin; `Copies` interleaved copies of the counts keep their
+// increments from waiting on each other.
+template <int Copies>
+void Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
+           int64_t begin, int64_t end, int64_t slots, int32_t* copies) {
+  const int32_t unmatched = static_cast<int32_t>(slots - 1);
+  constexpr int64_t kBlock = 1024;
+  int32_t block_slots[kBlock];
+  for (int64_t start = begin; start < end; start += kBlock) {
+    const int64_t size = std::min(kBlock, end - start);
+    // The slots first, in a loop the compiler vectorises; then the increments.
+    const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask + start);  // vectorisable
+    const VoteRule local = rule;  // in registers: the stores below cannot alias it
+    for (int64_t j = 0; j < size; ++j) {
+      const int32_t slot = column_map[start + j] * local.bins + local.Bin(dx[start + j]);
+      block_slots[j] = matched[j] ? slot : unmatched;
+    }
+    int64_t j = 0;
+    for (; j + Copies <= size; j += Copies)
+      for (int copy = 0; copy < Copies; ++copy) ++copies[copy * slots + block_slots[j + copy]];
+    for (; j < size; ++j) ++copies[block_slots[j]];
+  }
+}
+
+// Marks the inliers of columns [begin, end) and adds their dx and count to sums and totals, a run
+// of columns of one map at a time (a row's columns list their maps in order, in both layouts;
+// single_map: all columns are of map 0).
+void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
+             bool single_map, const float* centre, int64_t begin, int64_t end, bool* inliers,
+             float* sums, int32_t* totals) {
+  const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
+  uint8_t* marked = reinterpret_cast<uint8_t*>(inliers);
+  const float tolerance = rule.tolerance;
+  for (int64_t run = begin; run < end;) {
+    const int32_t map = column_map[run];
+    int64_t stop = end;
+    if (!single_map) {
+      stop = run + 1;
+      while (stop < end && column_map[stop] == map) ++stop;
+    }
+    const float map_centre = centre[map];
+    float sum = 0.0f;
+    int32_t count = 0;
+    int64_t k = run;
+#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+    const __m512 at = _mm512_set1_ps(map_centre), within = _mm512_set1_ps(tolerance);
+    const __m128i one = _mm_set1_epi8(1);
+    __m512 sums16 = _mm512_setzero_ps();
+    for (; k + 16 <= stop; k += 16) {
+      const __m512 value = _mm512_loadu_ps(dx + k);
+      const __m128i bytes = _mm_loadu_si128(reinterpret_cast<const __m128i*>(matched + k));
+      const __mmask16 inlier =
+          _mm_test_epi8_mask(bytes, bytes) &
+          _mm512_cmp_ps_mask(_mm512_abs_ps(_mm512_sub_ps(value, at)), within, _CMP_LT_OQ);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(marked + k), _mm_maskz_mov_epi8(inlier, one));
+      sums16 = _mm512_mask_add_ps(sums16, inlier, sums16, value);
+      count += __builtin_popcount(static_cast<unsigned>(inlier));
+    }
+    sum = _mm512_reduce_add_ps(sums16);
+#endif
+    for (; k < stop; ++k) {
+      const uint8_t inlier = matched[k] & (std::fabs(dx[k] - map_centre) < tolerance);
+      marked[k] = inlier;
+      sum += inlier ? dx[k] : 0.0f;
+      count += inlier;
+    }
+    sums[map] += sum;
+    totals[map] += count;
+    run = stop;
+  }
+}
+
+// The histogram vote of tempjax.heading.vote: dx and mask [R, K]; map of column k in row r:
+// r * maps + group[k]. Outputs shift and winner [R * maps], histogram [R * maps, bins],
+// inliers [R, K]. Rows are split over the threads; a row, when there are fewer rows than
+// threads (the map layout: one row of every map's matches), is split by columns.
+ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi::PRED> mask,
+                ffi::Buffer<ffi::S32> group, int64_t maps, int64_t bins, float bin_width,
+                float tolerance, int64_t min_inliers, ffi::ResultBuffer<ffi::F32> shift,
+                ffi::ResultBuffer<ffi::S32> winner, ffi::ResultBuffer<ffi::S32> histogram,
+                ffi::ResultBuffer<ffi::PRED> inliers) {
+  const auto shape = dx.dimensions();
+  if (shape.size() != 2 || mask.dimensions().size() != 2 || mask.dimensions()[0] != shape[0] ||
+      mask.dimensions()[1] != shape[1] || group.dimensions().size() != 1 ||
+      group.dimensions()[0] != shape[1] || maps < 1 || bins < 1)
+    return ffi::Error::InvalidArgument("vote: dx and mask [R, K], group [K], maps >= 1, bins >= 1");
+  const int64_t rows = shape[0], width = shape[1];
+  const int32_t centre_bin = static_cast<int32_t>(bins / 2);
+  const VoteRule rule{static_cast<int32_t>(bins), centre_bin, bin_width, bin_width / 2.0f,
+                      static_cast<float>(centre_bin), static_cast<float>(bins - 1), tolerance};
+  const int64_t needed = std::max<int64_t>(min_inliers, 1);
+  const int64_t slots = maps * bins + 1;
+  const float* all_dx = dx.typed_data();
+  const bool* all_mask = mask.typed_data();
+  const int32_t* column_map = group.typed_data();
+  const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
+  const int64_t column_chunks = rows >= threads ? 1 : std::min<int64_t>(threads, width / 4096 + 1);
+  // Copies of the counts only where they stay small (one map per row): with many maps per row,
+  // consecutive matches rarely share a slot, and zeroing and summing copies would cost more.
+  constexpr int64_t kCopies = 4;
+  const int64_t per_part = slots <= 4096 ? kCopies : 1;
+
+  // One row: counts, winners, inliers and shifts, with its columns in `column_chunks` parts.
+  auto vote_row = [&](int64_t row, bool split) {
+    const float* row_dx = all_dx + row * width;
+    const bool* row_mask = all_mask + row * width;
+    const int64_t parts = split ? column_chunks : 1;
+    std::unique_ptr<int32_t[]> copies(new int32_t[parts * per_part * slots]());
+    auto count_part = [&](int64_t part) {
+      const auto [begin, end] = Range(width, parts, part);
+      int32_t* counts = copies.get() + part * per_part * slots;
+      if (per_part == kCopies)
+        Count<kCopies>(rule, row_dx, row_mask, column_map, begin, end, slots, counts);
+      else
+        Count<1>(rule, row_dx, row_mask, column_map, begin, end, slots, counts);
+    };
+    if (split) ForEachChunk(pool, parts, count_part); else count_part(0);
+    int32_t* row_counts = histogram->typed_data() + row * maps * bins;
+    for (int64_t slot = 0; slot + 1 < slots; ++slot) {
+      int32_t total = 0;
+      for (int64_t copy = 0; copy < parts * per_part; ++copy) total += copies[copy * slots + slot];
+      row_counts[slot] = total;
+    }
+    std::unique_ptr<float[]> centre(new float[maps]);
+    int32_t* row_winner = winner->typed_data() + row * maps;
+    for (int64_t map = 0; map < maps; ++map) {
+      const int32_t* counts = row_counts + map * bins;
+      const int64_t best = std::max_element(counts, counts + bins) - counts;  // the first maximum
+      row_winner[map] = static_cast<int32_t>(best);
+      centre[map] = static_cast<float>(best - rule.centre_bin) * bin_width;
+    }
+    std::unique_ptr<float[]> sums(new float[parts * maps]());
+    std::unique_ptr<int32_t[]> totals(new int32_t[parts * maps]());
+    bool* row_inliers = inliers->typed_data() + row * width;
+    auto inlier_part = [&](int64_t part) {
+      const auto [begin, end] = Range(width, parts, part);
+      Inliers(rule, row_dx, row_mask, column_map, maps == 1, centre.get(), begin, end, row_inliers,
+              sums.get() + part * maps, totals.get() + part * maps);
+    };
+    if (split) ForEachChunk(pool, parts, inlier_part); else inlier_part(0);
+    float* row_shift = shift->typed_data() + row * maps;
+    for (int64_t map = 0; map < maps; ++map) {
+      float sum = 0.0f;
+      int64_t total = 0;
+      for (int64_t part = 0; part < parts; ++part) {
+        sum += sums[part * maps + map];
+        total += totals[part * maps + map];
+      }
+      row_shift[map] = total >= needed ? sum / static_cast<float>(total) : 0.0f;
+    }
+  };
+  if (column_chunks > 1) {
+    for (int64_t row = 0; row < rows; ++row) vote_row(row, true);
+  } else {
+    ParallelFor(pool, rows, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t row = begin; row < end; ++row) vote_row(row, false);
+    });
+  }
+  return ffi::Error::Success();
+}
+
+// The `want`-th largest key of keys[0..size) (want in [1, size]), fixed bit by bit from the top:
+// each bit costs one count of the keys at or above the candidate, a loop that vectorises.
+uint32_t LargestAt(const uint32_t* keys, int64_t size, int64_t want) {
+  // Bits above the highest one where the segment's keys differ are those of every key.
+  uint32_t low = ~uint32_t{0}, high = 0;
+  for (int64_t i = 0; i < size; ++i) {
+    low = std::min(low, keys[i]);
+    high = std::max(high, keys[i]);
+  }
+  const uint32_t differing = low ^ high;
+  if (differing == 0) return low;
+  const int top = 31 - __builtin_clz(differing);
+  uint32_t threshold = low & ~((uint32_t{2} << top) - 1);
+  const int32_t needed = static_cast<int32_t>(want);
+  for (int bit = top; bit >= 0; --bit) {
+    const uint32_t candidate = threshold | (uint32_t{1} << bit);
+    int32_t at_least = 0;
+    for (int64_t i = 0; i < size; ++i) at_least += keys[i] >= candidate;
+    if (at_least >= needed) threshold = candidate;
+  }
+  return threshold;
+}
+
+// Marks the `want` largest of keys[0..size), in index order among equal keys, or every key equal
+// to the threshold with `ties`: key i is feature index[i] (positions, ascending) of `keep` where
+// Indexed, else feature i.
+template <bool Indexed>
+void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64_t want,
+                 bool ties, bool* keep) {
+  auto at = [&](int64_t i) -> bool& { return keep[Indexed ? index[i] : i]; };
+  if (want <= 0) return;
+  if (want >= size) {
+    for (int64_t i = 0; i < size; ++i) at(i) = true;
+    return;
+  }
+  const uint32_t threshold = LargestAt(keys, size, want);
+  int32_t above = 0, equal = 0;
+  for (int64_t i = 0; i < size; ++i) {
+    above += keys[i] > threshold;
+    equal += keys[i] == threshold;
+  }
+  const int64_t equal_needed = want - above;
+  if (ties || equal_needed >= equal) {
+    for (int64_t i = 0; i < size; ++i) at(i) = keys[i] >= threshold;
+    return;
+  }
+  // Only some of the keys at the threshold: the first ones.
+  int64_t left = equal_needed;
+  for (int64_t i = 0; i < size; ++i) {
+    const bool is_equal = keys[i] == threshold;
+    at(i) = keys[i] > threshold || (is_equal && left > 0);
+    left -= is_equal;
+  }
+}
+
+// The selection of tempjax.strategies._keep: keys [N] uint32, segment [N] int32 in [0, S) (a
+// feature outside is never kept), want and sizes [S] int32 (the features of every segment),
+// listed [] bool (the segment ids never decrease), ties [] bool -> keep [N] bool: the want[s]
+// largest keys of every segment s, ties at a segment's threshold broken by the lower index, or
+// all kept with `ties`. Listed segments are read in place; others are first gathered by a
+// stable counting sort.
+ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> keys, ffi::Buffer<ffi::S32> segment,
+                ffi::Buffer<ffi::S32> want, ffi::Buffer<ffi::S32> sizes,
+                ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::PRED> ties,
+                ffi::ResultBuffer<ffi::PRED> keep) {
+  const int64_t count = keys.element_count(), segments = want.element_count();
+  if (segment.element_count() != count || sizes.element_count() != segments ||
+      listed.element_count() != 1 || ties.element_count() != 1)
+    return ffi::Error::InvalidArgument("keep: keys and segment [N], want and sizes [S], "
+                                       "listed and ties []");
+  const uint32_t* key = keys.typed_data();
+  const int32_t* id = segment.typed_data();
+  const int32_t* wanted = want.typed_data();
+  const bool in_place = listed.typed_data()[0], keep_ties = ties.typed_data()[0];
+  bool* kept = keep->typed_data();
+  std::fill(kept, kept + count, false);
+  std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
+  starts[0] = 0;
+  for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes.typed_data()[s];
+  if (starts[segments] > count)
+    return ffi::Error::InvalidArgument("keep: the segment sizes add up to more than the keys");
+  std::unique_ptr<int64_t[]> order;
+  std::unique_ptr<uint32_t[]> sorted_keys;
+  if (!in_place) {
+    order.reset(new int64_t[count]);
+    sorted_keys.reset(new uint32_t[count]);
+    std::unique_ptr<int64_t[]> next(new int64_t[segments]);
+    std::copy(starts.get(), starts.get() + segments, next.get());
+    for (int64_t i = 0; i < count; ++i) {
+      const int32_t s = id[i];
+      if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
+      const int64_t at = next[s]++;
+      order[at] = i;
+      sorted_keys[at] = key[i];
+    }
+  }
+  const uint32_t* segment_keys = in_place ? key : sorted_keys.get();
+  ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; ++s) {
+      const int64_t start = starts[s], size = starts[s + 1] - start;
+      if (in_place)
+        KeepLargest<false>(segment_keys + start, nullptr, size, wanted[s], keep_ties,
+                           kept + start);
+      else
+        KeepLargest<true>(segment_keys + start, order.get() + start, size, wanted[s], keep_ties,
+                          kept);
+    }
+  });
+  return ffi::Error::Success();
+}
+
+// jax.ops.segment_min of float32 values [N] over segment [N] int32 in [0, S) (others are
+// dropped) -> [S] (+inf for an empty segment); sizes [S] and listed [] as for Keep: listed
+// segments are reduced in place, one per thread at a time.
+ffi::Error SegmentMin(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
+                      ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
+                      ffi::Buffer<ffi::PRED> listed, ffi::ResultBuffer<ffi::F32> lowest) {
+  const int64_t count = values.element_count(), segments = sizes.element_count();
+  if (segment.element_count() != count || listed.element_count() != 1 ||
+      lowest->element_count() != segments)
+    return ffi::Error::InvalidArgument("segment_min: values and segment [N], sizes [S], listed []");
+  const float* value = values.typed_data();
+  const int32_t* id = segment.typed_data();
+  float* result = lowest->typed_data();
+  const float infinity = std::numeric_limits<float>::infinity();
+  if (!listed.typed_data()[0]) {
+    std::fill(result, result + segments, infinity);
+    for (int64_t i = 0; i < count; ++i)
+      if (id[i] >= 0 && id[i] < segments) result[id[i]] = std::min(result[id[i]], value[i]);
+    return ffi::Error::Success();
+  }
+  std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
+  starts[0] = 0;
+  for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes.typed_data()[s];
+  if (starts[segments] > count)
+    return ffi::Error::InvalidArgument("segment_min: the sizes add up to more than the values");
+  ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; ++s) {
+      float smallest = infinity;
+      for (int64_t i = starts[s]; i < starts[s + 1]; ++i) smallest = std::min(smallest, value[i]);
+      result[s] = smallest;
+    }
+  });
+  return ffi::Error::Success();
+}
+
+inline uint32_t RotateLeft(uint32_t value, int bits) {
+  return (value << bits) | (value >> (32 - bits));
+}
+
+// jax.random.bits(key, shape) for a threefry2x32 key with jax_threefry_partitionable (JAX's
+// defaults): element i is the xor of the two words of Threefry-2x32 (20 rounds) of the counter
+// (i >> 32, i & 0xffffffff). Bit for bit what XLA computes, in a loop the compiler vectorises.
+ffi::Error ThreefryBits(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> key,
+                        ffi::ResultBuffer<ffi::U32> bits) {
+  if (key.element_count() != 2)
+    return ffi::Error::InvalidArgument("threefry_bits: the key is two uint32 words");
+  const uint32_t k0 = key.typed_data()[0], k1 = key.typed_data()[1];
+  const uint32_t k2 = k0 ^ k1 ^ 0x1BD11BDAu;
+  const uint32_t schedule[3] = {k0, k1, k2};
+  uint32_t* out = bits->typed_data();
+  const int64_t count = bits->element_count();
+  ParallelFor(pool, count, 1 << 16, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      uint32_t x0 = static_cast<uint32_t>(static_cast<uint64_t>(i) >> 32) + k0;
+      uint32_t x1 = static_cast<uint32_t>(i) + k1;
+      static constexpr int kRotations[2][4] = {{13, 15, 26, 6}, {17, 29, 16, 24}};
+      for (int group = 0; group < 5; ++group) {
+        for (int round = 0; round < 4; ++round) {
+          x0 += x1;
+          x1 = RotateLeft(x1, kRotations[group % 2][round]);
+          x1 ^= x0;
+        }
+        x0 += schedule[(group + 1) % 3];
+        x1 += schedule[(group + 2) % 3] + static_cast<uint32_t>(group + 1);
+      }
+      out[i] = x0 ^ x1;
+    }
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_weighted_by_group, WeightedByGroup,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S8>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_keep, Keep,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_min, SegmentMin,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_threefry_bits, ThreefryBits,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::U32>>()
+                                  .Ret<ffi::Buffer<ffi::U32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_vote, Vote,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Attr<int64_t>("maps")
+                                  .Attr<int64_t>("bins")
+                                  .Attr<float>("bin_width")
+                                  .Attr<float>("tolerance")
+                                  .Attr<int64_t>("min_inliers")
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
