@@ -35,6 +35,35 @@ def test_predict_shapes(entry):
     np.testing.assert_allclose(np.asarray(batch[:, 0]), np.asarray(scalar), atol=entry.atol)
 
 
+@pytest.mark.parametrize("layout", ["maps", "events"])
+def test_fit_is_the_update_of_the_initial_state(entry, layout):
+    history = random_map_history(4)
+    if layout == "events":
+        history = as_events(history)
+    model = entry.build()
+    fitted = tj.fit(model, history)
+    updated = model.update(model.init(history.num_features), history)
+    assert (fitted.reference, fitted.num_features) == (updated.reference, updated.num_features)
+    for fitted_array, updated_array in zip(jax.tree_util.tree_leaves(fitted.stats),
+                                           jax.tree_util.tree_leaves(updated.stats)):
+        assert fitted_array.shape == updated_array.shape
+        assert fitted_array.dtype == updated_array.dtype
+    times = query_times(history)
+    np.testing.assert_allclose(np.asarray(model.predict(fitted, times)),
+                               np.asarray(model.predict(updated, times)), atol=entry.atol)
+
+
+def test_fit_of_a_model_with_checks_checks():
+    history = random_map_history(4)
+    with pytest.raises(TypeError, match="History"):
+        tj.fit(tj.models.sum(), history.states)
+    model = tj.models.persistence()
+    assert model.fit is not None
+    backwards = tj.History.from_events([[5.0, 1.0]], [[1, 1]])
+    with pytest.raises(ValueError):
+        tj.fit(model, backwards)
+
+
 def test_untrained_state_predicts_finite_scores(entry):
     model = entry.build()
     scores = model.predict(model.init(7), 1000.0)

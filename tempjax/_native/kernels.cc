@@ -95,8 +95,15 @@ ffi::Error WeightedByGroup(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> weights,
     std::fill(result, result + features, 0.0f);
     return ffi::Error::Success();
   }
+  // The hardware prefetcher alone leaves this loop at about 60% of a plain stream's speed:
+  // fetch the states of the feature about 4 KB ahead.
+  const int64_t ahead = std::max<int64_t>(4096 / std::max<int64_t>(steps, 1), 1);
   ParallelFor(pool, features, 4096, [&](int64_t begin, int64_t end) {
     for (int64_t feature = begin; feature < end; ++feature) {
+      if (feature + ahead < end) {
+        const int8_t* later = state_rows + (feature + ahead) * steps;
+        for (int64_t line = 0; line < steps; line += 64) __builtin_prefetch(later + line, 0, 3);
+      }
       const int64_t row = std::clamp<int64_t>(feature_group[feature], 0, groups - 1);
       result[feature] = WeightedRow(weight_rows + row * steps, state_rows + feature * steps, steps);
     }

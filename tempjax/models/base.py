@@ -71,6 +71,8 @@ class TemporalModel(NamedTuple):
     name: str
     params: dict
     kernel: Kernel
+    # update(init(F), history) as one compiled call (`tj.fit`), where the model has one.
+    fit: Callable[[History], ModelState] | None = None
 
 
 def make_model(name: str, params: dict, kernel: Kernel,
@@ -88,6 +90,11 @@ def make_model(name: str, params: dict, kernel: Kernel,
     update_compiled = jax.jit(kernel.update)
     predict_compiled = jax.jit(kernel.predict)
 
+    @functools.partial(jax.jit, static_argnums=0)
+    def fit_compiled(num_features, arrays, obs):
+        # The initial statistics are constants inside the update: never written, never read.
+        return kernel.update(kernel.init(num_features, **arrays), obs)
+
     def init(num_features, **options) -> ModelState:
         num_features = _checks.count("num_features", num_features)
         reference, arrays = None, {}
@@ -99,8 +106,7 @@ def make_model(name: str, params: dict, kernel: Kernel,
 
     def update(state: ModelState, history: History) -> ModelState:
         _check_state(state)
-        if not isinstance(history, History):
-            raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
+        _check_history(history)
         _checks.check_same("history.num_features", history.num_features,
                            "state.num_features", state.num_features)
         if check is not None:
@@ -115,11 +121,26 @@ def make_model(name: str, params: dict, kernel: Kernel,
         scores = predict_compiled(state.stats, jnp.asarray(_pad_queries(offsets)))
         return _slice_scores(scores, state.num_features, len(offsets), scalar)
 
-    return TemporalModel(init, update, predict, name, dict(params), kernel)
+    def fit(history: History) -> ModelState:
+        _check_history(history)
+        if check is not None:  # its checks need the initial state
+            return update(init(history.num_features), history)
+        padded = bucket(history.num_features)
+        reference, arrays = None, {}
+        if init_options is not None:
+            reference, arrays = init_options(history.num_features, padded)
+        reference = history.origin if reference is None else reference
+        obs = device_observations(history, padded, reference)
+        return ModelState(fit_compiled(padded, arrays, obs), reference, history.num_features)
+
+    return TemporalModel(init, update, predict, name, dict(params), kernel, fit)
 
 
 def fit(model: TemporalModel, history: History) -> ModelState:
-    """`model.update(model.init(history.num_features), history)`."""
+    """`model.update(model.init(history.num_features), history)`, in one compiled call where the
+    model has one (`model.fit`)."""
+    if model.fit is not None:
+        return model.fit(history)
     return model.update(model.init(history.num_features), history)
 
 
@@ -174,6 +195,11 @@ def _on_cpu(array: jax.Array) -> bool:
 
 def _pad_queries(offsets: np.ndarray) -> np.ndarray:
     return np.pad(offsets, (0, bucket(len(offsets), minimum=1) - len(offsets)))
+
+
+def _check_history(history) -> None:
+    if not isinstance(history, History):
+        raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
 
 
 def _check_state(state) -> None:

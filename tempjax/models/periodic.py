@@ -111,7 +111,8 @@ def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int =
     def grow_and_update(state: ModelState, history: History) -> ModelState:
         return model.update(_with_capacity(state, history), history)
 
-    return model._replace(update=grow_and_update)
+    # Fitting grows the initial buffer too: update(init(F), history), with no fused fit.
+    return model._replace(update=grow_and_update, fit=None)
 
 
 class _Settings(NamedTuple):
