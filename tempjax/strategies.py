@@ -149,11 +149,7 @@ def _quantile_want(scores, p, segments: _Segments):
 def _perturbed(scores, key, segments: _Segments, eps: float):
     """[R F] log(score - min of the map + eps) + Gumbel noise: its top n are a roulette-wheel
     draw without replacement."""
-    flat = scores.reshape(-1).astype(jnp.float32)
-    finite = jnp.isfinite(flat)
-    lowest = _segment_min(jnp.where(finite, flat, jnp.inf), segments)
-    weights = jnp.where(finite, flat - _per_feature(lowest, segments) + np.float32(eps),
-                        jnp.where(flat == jnp.inf, jnp.inf, 0.0))
+    weights = _roulette_weights(scores.reshape(-1).astype(jnp.float32), segments, eps)
     # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
     # changes the draw of a feature.
     rows, width = scores.shape
@@ -161,15 +157,19 @@ def _perturbed(scores, key, segments: _Segments, eps: float):
     return jnp.log(weights) + noise.reshape(-1)
 
 
-def _segment_min(values, segments: _Segments):
-    """[R G] the smallest of `values` [R F] in every segment (+inf where empty)."""
-    def xla(values):
-        return jax.ops.segment_min(values, segments.ids, segments.count)
+def _roulette_weights(flat, segments: _Segments, eps: float):
+    """[R F] score - (smallest finite score of the map) + eps; +inf scores weigh +inf, -inf 0."""
+    def xla(flat):
+        finite = jnp.isfinite(flat)
+        lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids,
+                                     segments.count)
+        return jnp.where(finite, flat - _per_feature(lowest, segments) + np.float32(eps),
+                         jnp.where(flat == jnp.inf, jnp.inf, 0.0))
 
     if not _native.available():
-        return xla(values)
-    return lax.platform_dependent(values, default=xla, cpu=lambda values: _native.segment_min(
-        values, segments.ids, segments.sizes.reshape(-1), segments.listed))
+        return xla(flat)
+    return lax.platform_dependent(flat, default=xla, cpu=lambda flat: _native.roulette_weights(
+        flat, segments.ids, segments.sizes.reshape(-1), segments.listed, eps))
 
 
 def _gumbel(key, shape) -> jax.Array:

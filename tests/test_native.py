@@ -92,18 +92,23 @@ def test_keep_equals_the_radix_select(listed, ties):
 
 
 @pytest.mark.parametrize("listed", [True, False])
-def test_segment_min_equals_jax(listed):
+def test_roulette_weights_equal_the_xla_weights(listed):
     rng = np.random.default_rng(int(listed))
     groups = rng.integers(0, 30, 5000)
     groups = np.sort(groups) if listed else groups
-    groups[groups == 4] = 5  # an empty map: +inf
+    groups[groups == 4] = 5  # an empty map
     values = rng.normal(size=(2, 5000)).astype(np.float32)
-    values[0, :7] = np.inf
+    values[0, :9] = [np.inf, -np.inf, np.inf, 3.0, -np.inf, 1e30, -1e30, 0.0, -0.0]
+    values[1, groups == 6] = -np.inf  # a map without a finite score
     segments = strategies._segments(values.shape, jnp.asarray(groups.astype(np.int32)), 30)
     flat = jnp.asarray(values).reshape(-1)
-    native = strategies._segment_min(flat, segments)
-    np.testing.assert_array_equal(np.asarray(native), np.asarray(
-        jax.ops.segment_min(flat, segments.ids, segments.count)))
+    native = strategies._roulette_weights(flat, segments, 1e-6)
+    finite = np.isfinite(values)
+    lowest = np.asarray(jax.ops.segment_min(jnp.where(finite.reshape(-1), flat, jnp.inf),
+                                            segments.ids, segments.count))
+    expected = np.where(finite.reshape(-1), flat - lowest[np.asarray(segments.ids)]
+                        + np.float32(1e-6), np.where(flat == np.inf, np.inf, 0.0))
+    np.testing.assert_array_equal(np.asarray(native), expected.astype(np.float32))
 
 
 @pytest.mark.parametrize("shape", [(5,), (3, 1000), (2, 70000)])

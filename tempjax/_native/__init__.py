@@ -30,7 +30,7 @@ from .._cache import default_cache_folder
 
 _SOURCE = "kernels.cc"
 _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep",
-            "tempjax_segment_min", "tempjax_threefry_bits")
+            "tempjax_roulette_weights", "tempjax_threefry_bits")
 _COMPILERS = ("c++", "g++", "clang++")
 _lock = threading.Lock()
 _loaded: bool | None = None
@@ -84,15 +84,16 @@ def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
         sizes.astype(jnp.int32), jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
 
 
-def segment_min(values: jax.Array, segment: jax.Array, sizes: jax.Array,
-                listed: jax.Array) -> jax.Array:
-    """`jax.ops.segment_min(values, segment, len(sizes))` of float32 values [N] (+inf for an empty
-    segment); sizes and listed as for `keep`."""
+def roulette_weights(values: jax.Array, segment: jax.Array, sizes: jax.Array,
+                     listed: jax.Array, eps: float) -> jax.Array:
+    """[N] float32 weights of the Monte-Carlo strategy: value - (smallest finite value of its
+    segment) + eps for finite values, +inf for +inf, 0 for -inf; segment, sizes and listed as for
+    `keep`."""
     _require()
-    result = jax.ShapeDtypeStruct(sizes.shape, jnp.float32)
-    return jax.ffi.ffi_call("tempjax_segment_min", result, vmap_method="sequential")(
+    result = jax.ShapeDtypeStruct(values.shape, jnp.float32)
+    return jax.ffi.ffi_call("tempjax_roulette_weights", result, vmap_method="sequential")(
         values.astype(jnp.float32), segment.astype(jnp.int32), sizes.astype(jnp.int32),
-        jnp.asarray(listed, jnp.bool_))
+        jnp.asarray(listed, jnp.bool_), eps=np.float32(eps))
 
 
 def threefry_bits(key_data: jax.Array, shape) -> jax.Array:

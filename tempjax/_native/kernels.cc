@@ -301,7 +301,9 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
 }
 
 // The `want`-th largest key of keys[0..size) (want in [1, size]), fixed bit by bit from the top:
-// each bit costs one count of the keys at or above the candidate, a loop that vectorises.
+// each bit costs one count of the keys at or above the candidate, a loop that vectorises. Once
+// exactly `want` keys are at or above a candidate, the answer is the smallest of them: for
+// scattered keys that happens after about log2(size) bits instead of 32.
 uint32_t LargestAt(const uint32_t* keys, int64_t size, int64_t want) {
   // Bits above the highest one where the segment's keys differ are those of every key.
   uint32_t low = ~uint32_t{0}, high = 0;
@@ -318,7 +320,14 @@ uint32_t LargestAt(const uint32_t* keys, int64_t size, int64_t want) {
     const uint32_t candidate = threshold | (uint32_t{1} << bit);
     int32_t at_least = 0;
     for (int64_t i = 0; i < size; ++i) at_least += keys[i] >= candidate;
-    if (at_least >= needed) threshold = candidate;
+    if (at_least < needed) continue;
+    threshold = candidate;
+    if (at_least == needed) {
+      uint32_t smallest = ~uint32_t{0};
+      for (int64_t i = 0; i < size; ++i)
+        smallest = std::min(smallest, keys[i] >= candidate ? keys[i] : ~uint32_t{0});
+      return smallest;
+    }
   }
   return threshold;
 }
@@ -411,36 +420,60 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> keys, ffi::Buffer<ff
   return ffi::Error::Success();
 }
 
-// jax.ops.segment_min of float32 values [N] over segment [N] int32 in [0, S) (others are
-// dropped) -> [S] (+inf for an empty segment); sizes [S] and listed [] as for Keep: listed
-// segments are reduced in place, one per thread at a time.
-ffi::Error SegmentMin(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
-                      ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
-                      ffi::Buffer<ffi::PRED> listed, ffi::ResultBuffer<ffi::F32> lowest) {
+// The roulette-wheel weights of tempjax.strategies._roulette_weights: for values [N] float32 in
+// segments (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep), weight = value -
+// (smallest finite value of its segment) + eps for a finite value, +inf for +inf, 0 for -inf
+// and NaN; a feature outside every segment gets 0.
+ffi::Error RouletteWeights(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
+                           ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
+                           ffi::Buffer<ffi::PRED> listed, float eps,
+                           ffi::ResultBuffer<ffi::F32> weights) {
   const int64_t count = values.element_count(), segments = sizes.element_count();
-  if (segment.element_count() != count || listed.element_count() != 1 ||
-      lowest->element_count() != segments)
-    return ffi::Error::InvalidArgument("segment_min: values and segment [N], sizes [S], listed []");
+  if (segment.element_count() != count || listed.element_count() != 1)
+    return ffi::Error::InvalidArgument("roulette_weights: values and segment [N], sizes [S], "
+                                       "listed []");
   const float* value = values.typed_data();
   const int32_t* id = segment.typed_data();
-  float* result = lowest->typed_data();
+  float* weight = weights->typed_data();
   const float infinity = std::numeric_limits<float>::infinity();
+  // Written so that the loops below vectorise: |v| < inf is "finite" (false for NaN).
+  auto weigh = [=](float v, float lowest) {
+    return std::fabs(v) < infinity ? (v - lowest) + eps : (v == infinity ? infinity : 0.0f);
+  };
   if (!listed.typed_data()[0]) {
-    std::fill(result, result + segments, infinity);
+    std::unique_ptr<float[]> lowest(new float[segments]);
+    std::fill(lowest.get(), lowest.get() + segments, infinity);
     for (int64_t i = 0; i < count; ++i)
-      if (id[i] >= 0 && id[i] < segments) result[id[i]] = std::min(result[id[i]], value[i]);
+      if (id[i] >= 0 && id[i] < segments && std::fabs(value[i]) < infinity)
+        lowest[id[i]] = std::min(lowest[id[i]], value[i]);
+    for (int64_t i = 0; i < count; ++i)
+      weight[i] = id[i] >= 0 && id[i] < segments ? weigh(value[i], lowest[id[i]]) : 0.0f;
     return ffi::Error::Success();
   }
   std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
   starts[0] = 0;
   for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes.typed_data()[s];
   if (starts[segments] > count)
-    return ffi::Error::InvalidArgument("segment_min: the sizes add up to more than the values");
+    return ffi::Error::InvalidArgument(
+        "roulette_weights: the sizes add up to more than the values");
+  std::fill(weight + starts[segments], weight + count, 0.0f);
   ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
     for (int64_t s = begin; s < end; ++s) {
-      float smallest = infinity;
-      for (int64_t i = starts[s]; i < starts[s + 1]; ++i) smallest = std::min(smallest, value[i]);
-      result[s] = smallest;
+      const int64_t first = starts[s], stop = starts[s + 1];
+      constexpr int kLanes = 16;
+      float lanes[kLanes];
+      std::fill(lanes, lanes + kLanes, infinity);
+      int64_t i = first;
+      for (; i + kLanes <= stop; i += kLanes)
+        for (int lane = 0; lane < kLanes; ++lane) {
+          const float v = value[i + lane];
+          lanes[lane] = std::min(lanes[lane], std::fabs(v) < infinity ? v : infinity);
+        }
+      float lowest = infinity;
+      for (; i < stop; ++i)
+        lowest = std::min(lowest, std::fabs(value[i]) < infinity ? value[i] : infinity);
+      for (float lane : lanes) lowest = std::min(lowest, lane);
+      for (i = first; i < stop; ++i) weight[i] = weigh(value[i], lowest);
     }
   });
   return ffi::Error::Success();
@@ -503,13 +536,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_keep, Keep,
                                   .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_min, SegmentMin,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_roulette_weights, RouletteWeights,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::PRED>>()
+                                  .Attr<float>("eps")
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_threefry_bits, ThreefryBits,
