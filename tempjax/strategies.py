@@ -92,22 +92,22 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
 def _n_best(scores, n, groups, num_groups):
     segments = _segments(scores.shape, groups, num_groups)
     want = jnp.minimum(n[:, None], segments.sizes)
-    return _keep(_keys(scores), segments, want, ties=False).reshape(scores.shape)
+    return _keep(scores, segments, want, ties=False).reshape(scores.shape)
 
 
 @partial(jax.jit, static_argnums=3)
 def _quantile(scores, p, groups, num_groups):
     segments = _segments(scores.shape, groups, num_groups)
     want = _quantile_want(scores, p, segments)
-    return _keep(_keys(scores), segments, want, ties=True).reshape(scores.shape)
+    return _keep(scores, segments, want, ties=True).reshape(scores.shape)
 
 
 @partial(jax.jit, static_argnums=(4, 5))
 def _monte_carlo(scores, n, key, groups, num_groups, eps):
     segments = _segments(scores.shape, groups, num_groups)
     want = jnp.minimum(n[:, None], segments.sizes)
-    keys = _keys(_perturbed(scores, key, segments, eps))
-    return _keep(keys, segments, want, ties=False).reshape(scores.shape)
+    return _keep(_perturbed(scores, key, segments, eps), segments, want,
+                 ties=False).reshape(scores.shape)
 
 
 def _any(code, parameter, key, scores, groups, num_groups: int, eps: float):
@@ -123,7 +123,7 @@ def _any(code, parameter, key, scores, groups, num_groups: int, eps: float):
                      jnp.where(is_quantile, _quantile_want(scores, parameter[None], segments),
                                jnp.minimum(count, segments.sizes)))
     ties = (code == KINDS.index("all")) | is_quantile
-    return _keep(_keys(values), segments, want, ties).reshape(scores.shape)
+    return _keep(values, segments, want, ties).reshape(scores.shape)
 
 
 def _quantile_want(scores, p, segments: _Segments):
@@ -353,26 +353,32 @@ def _segments(shape, groups, num_groups: int) -> _Segments:
     ids = (row * num_groups + groups).reshape(-1)
     if groups.ndim == 1:
         # Every row's ids are its groups plus row x G: listed exactly where the groups are sorted.
-        listed = jnp.all(groups[1:] >= groups[:-1])
-        sizes = jnp.broadcast_to(_group_sizes(groups, num_groups, listed), (rows, num_groups))
+        sizes, listed = _sizes(groups, num_groups)
+        sizes = jnp.broadcast_to(sizes, (rows, num_groups))
     else:
-        listed = jnp.all(ids[1:] >= ids[:-1])
-        sizes = jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, rows * num_groups)
+        sizes, listed = _sizes(ids, rows * num_groups)
         sizes = sizes.reshape(rows, num_groups)
     return _Segments(ids, rows * num_groups, sizes, width, listed)
 
 
-def _group_sizes(groups: jax.Array, num_groups: int, listed: jax.Array) -> jax.Array:
-    """Features of every group [G] int32: by binary search where the groups are `listed` in
-    order, else by a scatter-add."""
-    def searched():
-        bounds = jnp.searchsorted(groups, jnp.arange(num_groups + 1, dtype=groups.dtype))
-        return jnp.diff(bounds).astype(jnp.int32)
+def _sizes(ids: jax.Array, count: int):
+    """(features of every segment [count] int32, whether the ids [N] never decrease)."""
+    def xla(ids):
+        listed = jnp.all(ids[1:] >= ids[:-1])
 
-    def counted():
-        return jax.ops.segment_sum(jnp.ones(groups.shape, jnp.int32), groups, num_groups)
+        def searched():  # binary search, where the segments are listed in order
+            bounds = jnp.searchsorted(ids, jnp.arange(count + 1, dtype=ids.dtype))
+            return jnp.diff(bounds).astype(jnp.int32)
 
-    return lax.cond(listed, searched, counted)
+        def counted():
+            return jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, count)
+
+        return lax.cond(listed, searched, counted), listed
+
+    if not _native.available():
+        return xla(ids)
+    return lax.platform_dependent(ids, default=xla,
+                                  cpu=lambda ids: _native.segment_sizes(ids, count))
 
 
 def _per_feature(values: jax.Array, segments: _Segments) -> jax.Array:
@@ -474,18 +480,23 @@ def _choose_bin(counts, remaining):
     return chosen, above, equal
 
 
-def _keep(keys, segments: _Segments, want, ties) -> jax.Array:
-    """[R F] bool: the `want` [R, G] largest keys of every segment; keys equal to a segment's
-    threshold are all kept where `ties` (a bool, may be traced), else the lower indices first."""
-    if keys.dtype != jnp.uint32 or not _native.available():
-        return _keep_xla(keys, segments, want, ties)
+def _keep(values, segments: _Segments, want, ties) -> jax.Array:
+    """[R F] bool: the `want` [R, G] largest `values` [R, F] (ordered by `_keys`) of every
+    segment; values equal to a segment's threshold are all kept where `ties` (a bool, may be
+    traced), else the lower indices first."""
+    values = values.reshape(-1)
+    # The C++ kernel takes float32 values (it orders them itself: no array of keys) or 32-bit
+    # keys.
+    keys = values if values.dtype == jnp.float32 else _keys(values)
+    if keys.dtype not in (jnp.float32, jnp.uint32) or not _native.available():
+        return _keep_xla(_keys(values), segments, want, ties)
 
     def native(keys, want, ties):
         return _native.keep(keys, segments.ids, want.reshape(-1), segments.sizes.reshape(-1),
                             segments.listed, ties)
 
     def xla(keys, want, ties):
-        return _keep_xla(keys, segments, want, ties)
+        return _keep_xla(_keys(keys), segments, want, ties)
 
     return lax.platform_dependent(keys, want, jnp.asarray(ties), cpu=native, default=xla)
 

@@ -78,17 +78,21 @@ def test_keep_equals_the_radix_select(listed, ties):
     if listed:
         groups = np.sort(groups)
     groups[groups == 7] = 8  # an empty map
+    special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-40, -1e-40, 1e-45], np.float32)
     for values in (rng.normal(size=6000).astype(np.float32),     # distinct
-                   rng.integers(0, 5, 6000).astype(np.float32)):  # many ties
+                   rng.integers(0, 5, 6000).astype(np.float32),  # many ties
+                   rng.choice(special, 6000)):                   # NaN, infinities, zeros, subnormals
         scores = jnp.asarray(values[None])
         segments = strategies._segments(scores.shape, jnp.asarray(groups.astype(np.int32)),
                                         num_groups)
         keys = strategies._keys(scores)
         want = jnp.minimum(jnp.asarray(rng.integers(0, 300, (1, num_groups)), jnp.int32),
                            segments.sizes)
-        native = strategies._keep(keys, segments, want, ties)
         xla = strategies._keep_xla(keys, segments, want, ties)
-        np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
+        # From the float scores (the kernel takes their keys) and from the keys.
+        for given in (scores, keys):
+            native = strategies._keep(given, segments, want, ties)
+            np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
 
 
 @pytest.mark.parametrize("listed", [True, False])
@@ -109,6 +113,19 @@ def test_roulette_weights_equal_the_xla_weights(listed):
     expected = np.where(finite.reshape(-1), flat - lowest[np.asarray(segments.ids)]
                         + np.float32(1e-6), np.where(flat == np.inf, np.inf, 0.0))
     np.testing.assert_array_equal(np.asarray(native), expected.astype(np.float32))
+
+
+@pytest.mark.parametrize("listed", [True, False])
+@pytest.mark.parametrize("count", [0, 1, 200000])
+def test_segment_sizes_equal_the_xla_sizes(listed, count):
+    rng = np.random.default_rng(count)
+    ids = rng.integers(-1, 60, count)  # ids outside [0, 50) are not counted
+    ids = jnp.asarray((np.sort(ids) if listed else ids).astype(np.int32))
+    sizes, is_listed = strategies._sizes(ids, 50)
+    expected = np.bincount(np.asarray(ids)[(np.asarray(ids) >= 0) & (np.asarray(ids) < 50)],
+                           minlength=50)
+    np.testing.assert_array_equal(np.asarray(sizes), expected)
+    assert bool(is_listed) == bool(np.all(np.diff(np.asarray(ids)) >= 0))
 
 
 @pytest.mark.parametrize("shape", [(5,), (3, 1000), (2, 70000)])

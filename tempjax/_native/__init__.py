@@ -1,5 +1,7 @@
 """C++ CPU kernels, called from compiled JAX code through the XLA FFI, for the passes XLA:CPU
-runs far below memory speed (a gather fused into a reduction, a scatter-add histogram).
+runs far below memory speed: the sliding average's per-map weighted sum (a gather fused into a
+reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, and
+jax.random's threefry bits (a loop of 20 rounds) for the Monte-Carlo noise.
 
 The kernels are compiled on first use with the machine's C++ compiler (`$CXX`, else c++, g++ or
 clang++), for its CPU, against the FFI headers of the installed jaxlib, into
@@ -24,13 +26,14 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 
 from .._cache import default_cache_folder
 
 _SOURCE = "kernels.cc"
-_TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep",
-            "tempjax_roulette_weights", "tempjax_threefry_bits")
+_TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempjax_keep_f32",
+            "tempjax_roulette_weights", "tempjax_segment_sizes", "tempjax_threefry_bits")
 _COMPILERS = ("c++", "g++", "clang++")
 _lock = threading.Lock()
 _loaded: bool | None = None
@@ -73,15 +76,19 @@ def vote(dx: jax.Array, mask: jax.Array, group: jax.Array, maps: int, bins: int,
 
 def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
          listed: jax.Array, ties: jax.Array) -> jax.Array:
-    """[N] bool: the want[s] largest of the uint32 `keys` [N] of every segment s (`segment` [N]
-    int32 in [0, S); want and sizes [S] int32, sizes the features of each segment; listed: a bool
-    scalar, the segment ids never decrease), the lower index first among keys equal to a
-    segment's threshold, or all of those where `ties` (a bool scalar)."""
+    """[N] bool: the want[s] largest `keys` [N] of every segment s (uint32 keys, or float32
+    values ordered as `tempjax.strategies._keys` orders them), for `segment` [N] int32 in [0, S),
+    want and sizes [S] int32 (sizes: the features of each segment) and listed (a bool scalar:
+    the segment ids never decrease); the lower index first among keys equal to a segment's
+    threshold, or all of those where `ties` (a bool scalar)."""
     _require()
+    if keys.dtype not in (jnp.uint32, jnp.float32):
+        raise TypeError(f"keep takes uint32 keys or float32 values, got {keys.dtype}")
+    target = "tempjax_keep" if keys.dtype == jnp.uint32 else "tempjax_keep_f32"
     result = jax.ShapeDtypeStruct(keys.shape, jnp.bool_)
-    return jax.ffi.ffi_call("tempjax_keep", result, vmap_method="sequential")(
-        keys.astype(jnp.uint32), segment.astype(jnp.int32), want.astype(jnp.int32),
-        sizes.astype(jnp.int32), jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
+    return jax.ffi.ffi_call(target, result, vmap_method="sequential")(
+        keys, segment.astype(jnp.int32), want.astype(jnp.int32), sizes.astype(jnp.int32),
+        jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
 
 
 def roulette_weights(values: jax.Array, segment: jax.Array, sizes: jax.Array,
@@ -94,6 +101,15 @@ def roulette_weights(values: jax.Array, segment: jax.Array, sizes: jax.Array,
     return jax.ffi.ffi_call("tempjax_roulette_weights", result, vmap_method="sequential")(
         values.astype(jnp.float32), segment.astype(jnp.int32), sizes.astype(jnp.int32),
         jnp.asarray(listed, jnp.bool_), eps=np.float32(eps))
+
+
+def segment_sizes(segment: jax.Array, count: int):
+    """(sizes [count] int32: the features of every segment, ids outside [0, count) not counted;
+    listed: a bool scalar, whether the ids never decrease) of segment ids [N] int32."""
+    _require()
+    results = (jax.ShapeDtypeStruct((count,), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
+    return jax.ffi.ffi_call("tempjax_segment_sizes", results, vmap_method="sequential")(
+        segment.astype(jnp.int32))
 
 
 def threefry_bits(key_data: jax.Array, shape) -> jax.Array:
@@ -119,7 +135,7 @@ def _load() -> bool:
         for name in _TARGETS:
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, name)),
                                         platform="cpu")
-    except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as error:
+    except (OSError, RuntimeError, ValueError, AttributeError, subprocess.SubprocessError) as error:
         warnings.warn(f"tempjax runs its pure-JAX kernels, slower on a CPU, because its C++ "
                       f"kernels could not be built: {error} (TEMPJAX_NATIVE=0 silences this)",
                       RuntimeWarning, stacklevel=3)
@@ -139,7 +155,8 @@ def _compiled() -> Path:
     flags = ["-O3", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-w", "-I",
              jax.ffi.include_dir()]
     digest = hashlib.sha256()
-    for part in (source, jax.__version__, compiler, version, " ".join(flags), _cpu_identity()):
+    for part in (source, jaxlib.__version__, compiler, version, " ".join(flags),
+                 _cpu_identity()):
         digest.update(part if isinstance(part, bytes) else part.encode())
     folder = default_cache_folder() / "native"
     library = folder / f"kernels-{digest.hexdigest()[:16]}.so"

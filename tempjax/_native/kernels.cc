@@ -8,10 +8,12 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
 #include <mutex>
 #include <utility>
+#include <vector>
 
 #if defined(__AVX512F__)
 #include <immintrin.h>
@@ -364,13 +366,25 @@ void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64
   }
 }
 
-// The selection of tempjax.strategies._keep: keys [N] uint32, segment [N] int32 in [0, S) (a
-// feature outside is never kept), want and sizes [S] int32 (the features of every segment),
-// listed [] bool (the segment ids never decrease), ties [] bool -> keep [N] bool: the want[s]
-// largest keys of every segment s, ties at a segment's threshold broken by the lower index, or
-// all kept with `ties`. Listed segments are read in place; others are first gathered by a
-// stable counting sort.
-ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> keys, ffi::Buffer<ffi::S32> segment,
+// The order-preserving unsigned key of tempjax.strategies._keys: a float32 value's key (NaN
+// lowest, -0.0 and subnormals equal to 0, which XLA flushes on the CPU), or a uint32 key as is.
+inline uint32_t KeyOf(uint32_t key) { return key; }
+inline uint32_t KeyOf(float value) {
+  if (value != value) return 0;
+  if (std::fabs(value) < std::numeric_limits<float>::min()) value = 0.0f;
+  uint32_t bits;
+  std::memcpy(&bits, &value, sizeof bits);
+  return (bits & 0x80000000u) ? ~bits : (bits | 0x80000000u);
+}
+
+// The selection of tempjax.strategies._keep: keys [N] (uint32 keys, or float32 values whose
+// keys are taken), segment [N] int32 in [0, S) (a feature outside is never kept), want and sizes
+// [S] int32 (the features of every segment), listed [] bool (the segment ids never decrease),
+// ties [] bool -> keep [N] bool: the want[s] largest keys of every segment s, ties at a
+// segment's threshold broken by the lower index, or all kept with `ties`. Listed segments are
+// read in place; others are first gathered by a stable counting sort.
+template <ffi::DataType Type>
+ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S32> segment,
                 ffi::Buffer<ffi::S32> want, ffi::Buffer<ffi::S32> sizes,
                 ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::PRED> ties,
                 ffi::ResultBuffer<ffi::PRED> keep) {
@@ -379,7 +393,7 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> keys, ffi::Buffer<ff
       listed.element_count() != 1 || ties.element_count() != 1)
     return ffi::Error::InvalidArgument("keep: keys and segment [N], want and sizes [S], "
                                        "listed and ties []");
-  const uint32_t* key = keys.typed_data();
+  const auto* key = keys.typed_data();
   const int32_t* id = segment.typed_data();
   const int32_t* wanted = want.typed_data();
   const bool in_place = listed.typed_data()[0], keep_ties = ties.typed_data()[0];
@@ -402,19 +416,28 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> keys, ffi::Buffer<ff
       if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
       const int64_t at = next[s]++;
       order[at] = i;
-      sorted_keys[at] = key[i];
+      sorted_keys[at] = KeyOf(key[i]);
     }
   }
-  const uint32_t* segment_keys = in_place ? key : sorted_keys.get();
+  constexpr bool kUnsigned = Type == ffi::DataType::U32;
   ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+    std::vector<uint32_t> scratch;  // a listed segment's keys, where they must be taken
     for (int64_t s = begin; s < end; ++s) {
       const int64_t start = starts[s], size = starts[s + 1] - start;
-      if (in_place)
-        KeepLargest<false>(segment_keys + start, nullptr, size, wanted[s], keep_ties,
-                           kept + start);
-      else
-        KeepLargest<true>(segment_keys + start, order.get() + start, size, wanted[s], keep_ties,
-                          kept);
+      if (!in_place) {
+        KeepLargest<true>(sorted_keys.get() + start, order.get() + start, size, wanted[s],
+                          keep_ties, kept);
+        continue;
+      }
+      const uint32_t* segment_keys;
+      if constexpr (kUnsigned) {
+        segment_keys = key + start;
+      } else {
+        scratch.resize(size);
+        for (int64_t i = 0; i < size; ++i) scratch[i] = KeyOf(key[start + i]);
+        segment_keys = scratch.data();
+      }
+      KeepLargest<false>(segment_keys, nullptr, size, wanted[s], keep_ties, kept + start);
     }
   });
   return ffi::Error::Success();
@@ -479,6 +502,43 @@ ffi::Error RouletteWeights(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
   return ffi::Error::Success();
 }
 
+// The features of every segment: segment [N] int32 -> sizes [S] int32 (ids outside [0, S) are
+// not counted) and listed [] bool (the ids never decrease), in one pass split over the threads.
+ffi::Error SegmentSizes(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> segment,
+                        ffi::ResultBuffer<ffi::S32> sizes, ffi::ResultBuffer<ffi::PRED> listed) {
+  const int64_t count = segment.element_count(), segments = sizes->element_count();
+  const int32_t* id = segment.typed_data();
+  const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
+  const int64_t parts = std::max<int64_t>(std::min(threads, count / (1 << 16)), 1);
+  std::unique_ptr<int32_t[]> counts(new int32_t[parts * segments]());
+  std::unique_ptr<bool[]> ordered(new bool[parts]);
+  ForEachChunk(pool, parts, [&](int64_t part) {
+    const auto [begin, end] = Range(count, parts, part);
+    int32_t* part_counts = counts.get() + part * segments;
+    bool in_order = true;
+    for (int64_t i = begin; i < end; ++i) {
+      const int32_t s = id[i];
+      if (s >= 0 && s < segments) ++part_counts[s];
+      in_order &= i == begin || id[i - 1] <= s;
+    }
+    ordered[part] = in_order;
+  });
+  bool in_order = true;
+  for (int64_t part = 0; part < parts; ++part) {
+    in_order &= ordered[part];
+    const int64_t begin = Range(count, parts, part).first;
+    if (begin > 0 && begin < count) in_order &= id[begin - 1] <= id[begin];
+  }
+  int32_t* total = sizes->typed_data();
+  for (int64_t s = 0; s < segments; ++s) {
+    int32_t sum = 0;
+    for (int64_t part = 0; part < parts; ++part) sum += counts[part * segments + s];
+    total[s] = sum;
+  }
+  listed->typed_data()[0] = in_order;
+  return ffi::Error::Success();
+}
+
 inline uint32_t RotateLeft(uint32_t value, int bits) {
   return (value << bits) | (value >> (32 - bits));
 }
@@ -525,16 +585,20 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_weighted_by_group, WeightedByGroup,
                                   .Arg<ffi::Buffer<ffi::S8>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_keep, Keep,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::U32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Ret<ffi::Buffer<ffi::PRED>>());
+// The selection, for uint32 keys and for float32 values.
+#define TEMPJAX_KEEP_HANDLER(name, type)                                \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, Keep<type>,                       \
+                                ffi::Ffi::Bind()                        \
+                                    .Ctx<ffi::ThreadPool>()             \
+                                    .Arg<ffi::Buffer<type>>()           \
+                                    .Arg<ffi::Buffer<ffi::S32>>()       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()       \
+                                    .Arg<ffi::Buffer<ffi::S32>>()       \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()      \
+                                    .Arg<ffi::Buffer<ffi::PRED>>()      \
+                                    .Ret<ffi::Buffer<ffi::PRED>>());
+TEMPJAX_KEEP_HANDLER(tempjax_keep, ffi::U32)
+TEMPJAX_KEEP_HANDLER(tempjax_keep_f32, ffi::F32)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_roulette_weights, RouletteWeights,
                               ffi::Ffi::Bind()
@@ -545,6 +609,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_roulette_weights, RouletteWeights,
                                   .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Attr<float>("eps")
                                   .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_sizes, SegmentSizes,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_threefry_bits, ThreefryBits,
                               ffi::Ffi::Bind()
