@@ -139,29 +139,57 @@ struct VoteRule {
   }
 };
 
-// Adds the matches of columns [begin, end) of one row to counts [maps * bins + 1] (the last
-// slot takes the entries that are not matches, so the loop has no branch). Consecutive matches
-// of a map mostly fall into one bin; `Copies` interleaved copies of the counts keep their
-// increments from waiting on each other.
-template <int Copies>
+// The end of the run of columns from `run` on (before `end`) that belong to the map of `run`,
+// checked 16 columns at a time (a loop the compiler vectorises), then one at a time.
+int64_t RunEnd(const int32_t* column_map, int64_t run, int64_t end) {
+  const int32_t map = column_map[run];
+  int64_t stop = run + 1;
+  for (; stop + 16 <= end; stop += 16) {
+    int32_t differ = 0;
+    for (int lane = 0; lane < 16; ++lane) differ |= column_map[stop + lane] ^ map;
+    if (differ) break;
+  }
+  while (stop < end && column_map[stop] == map) ++stop;
+  return stop;
+}
+
+// Adds the matches of columns [begin, end) of one row to counts [maps * bins], a run of columns
+// of one map at a time (single_map: all columns are of map 0). Consecutive matches of a map
+// mostly fall into one bin: a run's matches are counted in kCopies interleaved copies of its
+// histogram (copies: kCopies * (bins + 1) ints; the extra bin takes the entries that are not
+// matches, so the loop has no branch), so that the increments do not wait on each other.
+constexpr int kCopies = 4;
 void Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
-           int64_t begin, int64_t end, int64_t slots, int32_t* copies) {
-  const int32_t unmatched = static_cast<int32_t>(slots - 1);
+           bool single_map, int64_t begin, int64_t end, int32_t* counts, int32_t* copies) {
+  const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
+  const VoteRule local = rule;  // in registers: the stores below cannot alias it
+  const int32_t width = local.bins + 1;
   constexpr int64_t kBlock = 1024;
-  int32_t block_slots[kBlock];
-  for (int64_t start = begin; start < end; start += kBlock) {
-    const int64_t size = std::min(kBlock, end - start);
-    // The slots first, in a loop the compiler vectorises; then the increments.
-    const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask + start);  // vectorisable
-    const VoteRule local = rule;  // in registers: the stores below cannot alias it
-    for (int64_t j = 0; j < size; ++j) {
-      const int32_t slot = column_map[start + j] * local.bins + local.Bin(dx[start + j]);
-      block_slots[j] = matched[j] ? slot : unmatched;
+  int32_t block_bins[kBlock];
+  for (int64_t run = begin; run < end;) {
+    const int32_t map = column_map[run];
+    const int64_t stop = single_map ? end : RunEnd(column_map, run, end);
+    int32_t* map_counts = counts + static_cast<int64_t>(map) * local.bins;
+    if (stop - run < 64) {  // too short to pay for the copies
+      for (int64_t k = run; k < stop; ++k)
+        if (matched[k]) ++map_counts[local.Bin(dx[k])];
+      run = stop;
+      continue;
     }
-    int64_t j = 0;
-    for (; j + Copies <= size; j += Copies)
-      for (int copy = 0; copy < Copies; ++copy) ++copies[copy * slots + block_slots[j + copy]];
-    for (; j < size; ++j) ++copies[block_slots[j]];
+    std::fill(copies, copies + kCopies * width, 0);
+    for (int64_t start = run; start < stop; start += kBlock) {
+      const int64_t size = std::min(kBlock, stop - start);
+      // The bins first, in a loop the compiler vectorises; then the increments.
+      for (int64_t j = 0; j < size; ++j)
+        block_bins[j] = matched[start + j] ? local.Bin(dx[start + j]) : local.bins;
+      int64_t j = 0;
+      for (; j + kCopies <= size; j += kCopies)
+        for (int copy = 0; copy < kCopies; ++copy) ++copies[copy * width + block_bins[j + copy]];
+      for (; j < size; ++j) ++copies[block_bins[j]];
+    }
+    for (int32_t bin = 0; bin < local.bins; ++bin)
+      for (int copy = 0; copy < kCopies; ++copy) map_counts[bin] += copies[copy * width + bin];
+    run = stop;
   }
 }
 
@@ -176,11 +204,7 @@ void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int3
   const float tolerance = rule.tolerance;
   for (int64_t run = begin; run < end;) {
     const int32_t map = column_map[run];
-    int64_t stop = end;
-    if (!single_map) {
-      stop = run + 1;
-      while (stop < end && column_map[stop] == map) ++stop;
-    }
+    const int64_t stop = single_map ? end : RunEnd(column_map, run, end);
     const float map_centre = centre[map];
     float sum = 0.0f;
     int32_t count = 0;
@@ -232,38 +256,33 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
   const VoteRule rule{static_cast<int32_t>(bins), centre_bin, bin_width, bin_width / 2.0f,
                       static_cast<float>(centre_bin), static_cast<float>(bins - 1), tolerance};
   const int64_t needed = std::max<int64_t>(min_inliers, 1);
-  const int64_t slots = maps * bins + 1;
+  const int64_t slots = maps * bins;
   const float* all_dx = dx.typed_data();
   const bool* all_mask = mask.typed_data();
   const int32_t* column_map = group.typed_data();
   const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
   const int64_t column_chunks = rows >= threads ? 1 : std::min<int64_t>(threads, width / 4096 + 1);
-  // Copies of the counts only where they stay small (one map per row): with many maps per row,
-  // consecutive matches rarely share a slot, and zeroing and summing copies would cost more.
-  constexpr int64_t kCopies = 4;
-  const int64_t per_part = slots <= 4096 ? kCopies : 1;
 
   // One row: counts, winners, inliers and shifts, with its columns in `column_chunks` parts.
   auto vote_row = [&](int64_t row, bool split) {
     const float* row_dx = all_dx + row * width;
     const bool* row_mask = all_mask + row * width;
     const int64_t parts = split ? column_chunks : 1;
-    std::unique_ptr<int32_t[]> copies(new int32_t[parts * per_part * slots]());
+    // The first part counts into the output, the others into their own histograms, added after.
+    int32_t* row_counts = histogram->typed_data() + row * slots;
+    std::fill(row_counts, row_counts + slots, 0);
+    std::unique_ptr<int32_t[]> other_counts(new int32_t[(parts - 1) * slots]());
+    std::unique_ptr<int32_t[]> copies(new int32_t[parts * kCopies * (bins + 1)]);
     auto count_part = [&](int64_t part) {
       const auto [begin, end] = Range(width, parts, part);
-      int32_t* counts = copies.get() + part * per_part * slots;
-      if (per_part == kCopies)
-        Count<kCopies>(rule, row_dx, row_mask, column_map, begin, end, slots, counts);
-      else
-        Count<1>(rule, row_dx, row_mask, column_map, begin, end, slots, counts);
+      int32_t* counts = part == 0 ? row_counts : other_counts.get() + (part - 1) * slots;
+      Count(rule, row_dx, row_mask, column_map, maps == 1, begin, end, counts,
+            copies.get() + part * kCopies * (bins + 1));
     };
     if (split) ForEachChunk(pool, parts, count_part); else count_part(0);
-    int32_t* row_counts = histogram->typed_data() + row * maps * bins;
-    for (int64_t slot = 0; slot + 1 < slots; ++slot) {
-      int32_t total = 0;
-      for (int64_t copy = 0; copy < parts * per_part; ++copy) total += copies[copy * slots + slot];
-      row_counts[slot] = total;
-    }
+    for (int64_t part = 1; part < parts; ++part)
+      for (int64_t slot = 0; slot < slots; ++slot)
+        row_counts[slot] += other_counts[(part - 1) * slots + slot];
     std::unique_ptr<float[]> centre(new float[maps]);
     int32_t* row_winner = winner->typed_data() + row * maps;
     for (int64_t map = 0; map < maps; ++map) {
