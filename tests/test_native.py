@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tempjax as tj
 from tempjax import _native, heading, strategies
-from tempjax.models import sliding
+from tempjax.models import base, sliding
 
 from conftest import ROOT
 
@@ -149,6 +150,29 @@ def test_kernels_run_under_vmap():
     batched = jax.vmap(lambda s: strategies.n_best(s, 5, groups, num_groups=9))(scores)
     one_by_one = [strategies.n_best(scores[i], 5, groups, num_groups=9) for i in range(4)]
     np.testing.assert_array_equal(np.asarray(batched), np.asarray(one_by_one))
+
+
+def test_code_lowered_for_a_gpu_has_no_cpu_kernel():
+    """The C++ kernels exist only for the CPU: lowered for CUDA, the same functions are pure JAX."""
+    scores = jnp.zeros((2, 1000), jnp.float32)
+    groups = jnp.zeros(1000, jnp.int32)
+    model = tj.models.sliding_average(3600.0)
+    history = tj.History.from_maps(np.zeros((3, 4)), np.ones((30, 4), np.int8),
+                                   np.arange(30) % 3)
+    observations = base.device_observations(history, 32, 0)
+    functions = {
+        "monte_carlo": (lambda s, g: strategies.monte_carlo(s, 5, jax.random.key(0), g,
+                                                            num_groups=10), (scores, groups)),
+        "quantile": (lambda s, g: strategies.quantile(s, 0.5, g, num_groups=10), (scores, groups)),
+        "vote": (lambda dx, mask: heading.vote(dx, mask, heading.Rows(), heading.VoteSettings()),
+                 (scores, scores > 0)),
+        "sliding_average": (lambda obs: model.kernel.update(model.kernel.init(32), obs),
+                            (observations,)),
+    }
+    for name, (function, arguments) in functions.items():
+        for platform, expected in (("cuda", False), ("cpu", True)):
+            lowered = jax.jit(function).trace(*arguments).lower(lowering_platforms=(platform,))
+            assert ("tempjax_" in lowered.as_text()) == expected, (name, platform)
 
 
 def _run(code: str, **environment):
