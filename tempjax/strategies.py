@@ -9,7 +9,8 @@ keys and every map's threshold key is fixed digit by digit from the top, with on
 (a scatter-add over all features) per digit, until every map needs all or none of the keys that
 share the digits found so far. That is O(F) per digit with no padding to the largest map; ties at a
 map's threshold are then broken by the index with the same select on index keys, only when some
-map needs it.
+map needs it. On the CPU a C++ kernel (`tempjax._native`) makes the same selection one map at a
+time, in cache, and gives the same masks.
 
 On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
 [0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
