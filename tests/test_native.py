@@ -70,6 +70,15 @@ def test_vote_equals_the_xla_vote(case):
                                atol=1e-3)
 
 
+def test_vote_with_a_map_outside_the_maps_is_an_error_not_a_stray_write():
+    dx = jnp.zeros((1, 6), jnp.float32)
+    groups = jnp.array([0, 0, 1, 1, 2, 7], jnp.int32)  # 7: not one of the 3 maps
+    settings = heading.VoteSettings()
+    with pytest.raises(Exception, match="outside"):
+        vote = heading._vote_native(dx, dx == 0, heading.Rows(groups, 3), settings)
+        vote.shift.block_until_ready()
+
+
 @pytest.mark.parametrize("listed", [True, False])
 @pytest.mark.parametrize("ties", [True, False])
 def test_keep_equals_the_radix_select(listed, ties):
@@ -82,7 +91,7 @@ def test_keep_equals_the_radix_select(listed, ties):
     special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1e-40, -1e-40, 1e-45], np.float32)
     for values in (rng.normal(size=6000).astype(np.float32),     # distinct
                    rng.integers(0, 5, 6000).astype(np.float32),  # many ties
-                   rng.choice(special, 6000)):                   # NaN, infinities, zeros, subnormals
+                   rng.choice(special, 6000)):                   # NaN, inf, zeros, subnormals
         scores = jnp.asarray(values[None])
         segments = strategies._segments(scores.shape, jnp.asarray(groups.astype(np.int32)),
                                         num_groups)

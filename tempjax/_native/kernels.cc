@@ -5,6 +5,7 @@
 // tempjax/heading.py, tempjax/strategies.py), which serves other platforms and machines without
 // a C++ compiler.
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <cstdint>
@@ -159,8 +160,10 @@ int64_t RunEnd(const int32_t* column_map, int64_t run, int64_t end) {
 // histogram (copies: kCopies * (bins + 1) ints; the extra bin takes the entries that are not
 // matches, so the loop has no branch), so that the increments do not wait on each other.
 constexpr int kCopies = 4;
-void Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
-           bool single_map, int64_t begin, int64_t end, int32_t* counts, int32_t* copies) {
+// Returns false, counting nothing more, at a map outside [0, maps).
+bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
+           bool single_map, int64_t maps, int64_t begin, int64_t end, int32_t* counts,
+           int32_t* copies) {
   const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
   const VoteRule local = rule;  // in registers: the stores below cannot alias it
   const int32_t width = local.bins + 1;
@@ -169,6 +172,7 @@ void Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
   for (int64_t run = begin; run < end;) {
     const int32_t map = column_map[run];
     const int64_t stop = single_map ? end : RunEnd(column_map, run, end);
+    if (map < 0 || map >= maps) return false;
     int32_t* map_counts = counts + static_cast<int64_t>(map) * local.bins;
     if (stop - run < 64) {  // too short to pay for the copies
       for (int64_t k = run; k < stop; ++k)
@@ -191,6 +195,7 @@ void Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
       for (int copy = 0; copy < kCopies; ++copy) map_counts[bin] += copies[copy * width + bin];
     run = stop;
   }
+  return true;
 }
 
 // Marks the inliers of columns [begin, end) and adds their dx and count to sums and totals, a run
@@ -252,6 +257,7 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
       group.dimensions()[0] != shape[1] || maps < 1 || bins < 1)
     return ffi::Error::InvalidArgument("vote: dx and mask [R, K], group [K], maps >= 1, bins >= 1");
   const int64_t rows = shape[0], width = shape[1];
+  const int32_t* column_map = group.typed_data();
   const int32_t centre_bin = static_cast<int32_t>(bins / 2);
   const VoteRule rule{static_cast<int32_t>(bins), centre_bin, bin_width, bin_width / 2.0f,
                       static_cast<float>(centre_bin), static_cast<float>(bins - 1), tolerance};
@@ -259,10 +265,11 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
   const int64_t slots = maps * bins;
   const float* all_dx = dx.typed_data();
   const bool* all_mask = mask.typed_data();
-  const int32_t* column_map = group.typed_data();
   const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
   const int64_t column_chunks = rows >= threads ? 1 : std::min<int64_t>(threads, width / 4096 + 1);
 
+  // The maps index the histograms: one outside [0, maps) is an error, not a write out of bounds.
+  std::atomic<bool> out_of_range{false};
   // One row: counts, winners, inliers and shifts, with its columns in `column_chunks` parts.
   auto vote_row = [&](int64_t row, bool split) {
     const float* row_dx = all_dx + row * width;
@@ -276,10 +283,12 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
     auto count_part = [&](int64_t part) {
       const auto [begin, end] = Range(width, parts, part);
       int32_t* counts = part == 0 ? row_counts : other_counts.get() + (part - 1) * slots;
-      Count(rule, row_dx, row_mask, column_map, maps == 1, begin, end, counts,
-            copies.get() + part * kCopies * (bins + 1));
+      if (!Count(rule, row_dx, row_mask, column_map, maps == 1, maps, begin, end, counts,
+                 copies.get() + part * kCopies * (bins + 1)))
+        out_of_range = true;
     };
     if (split) ForEachChunk(pool, parts, count_part); else count_part(0);
+    if (out_of_range) return;
     for (int64_t part = 1; part < parts; ++part)
       for (int64_t slot = 0; slot < slots; ++slot)
         row_counts[slot] += other_counts[(part - 1) * slots + slot];
@@ -318,6 +327,7 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
       for (int64_t row = begin; row < end; ++row) vote_row(row, false);
     });
   }
+  if (out_of_range) return ffi::Error::InvalidArgument("vote: a match's map is outside [0, maps)");
   return ffi::Error::Success();
 }
 
