@@ -26,6 +26,12 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+// Splits [0, count) into `chunks` ranges (ParallelFor's split): range `chunk`.
+inline std::pair<int64_t, int64_t> Range(int64_t count, int64_t chunks, int64_t chunk) {
+  const int64_t step = (count + chunks - 1) / chunks;
+  return {std::min(count, chunk * step), std::min(count, (chunk + 1) * step)};
+}
+
 // Runs body(begin, end) over [0, count) split into one chunk per thread of XLA's intra-op pool
 // (the caller's thread takes the last), and returns when all chunks are done.
 template <typename Body>
@@ -40,15 +46,16 @@ void ParallelFor(ffi::ThreadPool& pool, int64_t count, int64_t min_chunk, const 
   std::mutex mutex;
   std::condition_variable finished;
   int64_t pending = chunks - 1;
-  const int64_t step = (count + chunks - 1) / chunks;
   for (int64_t chunk = 0; chunk + 1 < chunks; ++chunk) {
     pool.Schedule([&, chunk] {
-      body(chunk * step, std::min(count, (chunk + 1) * step));
+      const auto [begin, end] = Range(count, chunks, chunk);
+      body(begin, end);
       std::lock_guard<std::mutex> lock(mutex);
       if (--pending == 0) finished.notify_one();
     });
   }
-  body((chunks - 1) * step, count);
+  const auto [begin, end] = Range(count, chunks, chunks - 1);
+  body(begin, end);
   std::unique_lock<std::mutex> lock(mutex);
   finished.wait(lock, [&] { return pending == 0; });
 }
@@ -112,12 +119,6 @@ ffi::Error WeightedByGroup(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> weights,
     }
   });
   return ffi::Error::Success();
-}
-
-// Splits [0, count) into `chunks` ranges for ParallelFor-style work: range `chunk`.
-inline std::pair<int64_t, int64_t> Range(int64_t count, int64_t chunks, int64_t chunk) {
-  const int64_t step = (count + chunks - 1) / chunks;
-  return {std::min(count, chunk * step), std::min(count, (chunk + 1) * step)};
 }
 
 // body(chunk) for chunk in [0, chunks), spread over XLA's intra-op pool.
@@ -395,6 +396,16 @@ void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64
   }
 }
 
+// Where every segment starts when the segments are listed one after the other: [S + 1] offsets
+// from sizes [S]; null if they add up to more than `count` features.
+std::unique_ptr<int64_t[]> SegmentStarts(const int32_t* sizes, int64_t segments, int64_t count) {
+  std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
+  starts[0] = 0;
+  for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes[s];
+  if (starts[segments] > count) starts.reset();
+  return starts;
+}
+
 // The order-preserving unsigned key of tempjax.strategies._keys: a float32 value's key (NaN
 // lowest, -0.0 and subnormals equal to 0, which XLA flushes on the CPU), or a uint32 key as is.
 inline uint32_t KeyOf(uint32_t key) { return key; }
@@ -428,10 +439,8 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S
   const bool in_place = listed.typed_data()[0], keep_ties = ties.typed_data()[0];
   bool* kept = keep->typed_data();
   std::fill(kept, kept + count, false);
-  std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
-  starts[0] = 0;
-  for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes.typed_data()[s];
-  if (starts[segments] > count)
+  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
+  if (!starts)
     return ffi::Error::InvalidArgument("keep: the segment sizes add up to more than the keys");
   std::unique_ptr<int64_t[]> order;
   std::unique_ptr<uint32_t[]> sorted_keys;
@@ -502,10 +511,8 @@ ffi::Error RouletteWeights(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
       weight[i] = id[i] >= 0 && id[i] < segments ? weigh(value[i], lowest[id[i]]) : 0.0f;
     return ffi::Error::Success();
   }
-  std::unique_ptr<int64_t[]> starts(new int64_t[segments + 1]);
-  starts[0] = 0;
-  for (int64_t s = 0; s < segments; ++s) starts[s + 1] = starts[s] + sizes.typed_data()[s];
-  if (starts[segments] > count)
+  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
+  if (!starts)
     return ffi::Error::InvalidArgument(
         "roulette_weights: the sizes add up to more than the values");
   std::fill(weight + starts[segments], weight + count, 0.0f);

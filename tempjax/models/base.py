@@ -95,13 +95,17 @@ def make_model(name: str, params: dict, kernel: Kernel,
         # The initial statistics are constants inside the update: never written, never read.
         return kernel.update(kernel.init(num_features, **arrays), obs)
 
+    def initial(num_features: int, **options):
+        """(reference, arrays for kernel.init) of the initial state, checked on the host."""
+        if init_options is not None:
+            return init_options(num_features, bucket(num_features), **options)
+        if options:
+            raise TypeError(f"{name}.init takes no options, got {', '.join(sorted(options))}")
+        return None, {}
+
     def init(num_features, **options) -> ModelState:
         num_features = _checks.count("num_features", num_features)
-        reference, arrays = None, {}
-        if init_options is not None:
-            reference, arrays = init_options(num_features, bucket(num_features), **options)
-        elif options:
-            raise TypeError(f"{name}.init takes no options, got {', '.join(sorted(options))}")
+        reference, arrays = initial(num_features, **options)
         return ModelState(init_compiled(bucket(num_features), **arrays), reference, num_features)
 
     def update(state: ModelState, history: History) -> ModelState:
@@ -126,9 +130,7 @@ def make_model(name: str, params: dict, kernel: Kernel,
         if check is not None:  # its checks need the initial state
             return update(init(history.num_features), history)
         padded = bucket(history.num_features)
-        reference, arrays = None, {}
-        if init_options is not None:
-            reference, arrays = init_options(history.num_features, padded)
+        reference, arrays = initial(history.num_features)
         reference = history.origin if reference is None else reference
         obs = device_observations(history, padded, reference)
         return ModelState(fit_compiled(padded, arrays, obs), reference, history.num_features)
