@@ -12,7 +12,7 @@ features); n = 100 (half a map), p = 0.5. Per size:
   selection keeps; `lax.sort 3 keys`: one sort by (map, -score, index), the textbook way.
 - numpy: the same per-map selection vectorised: `np.lexsort` by (map, -score) (stable: ties by the
   index), the rank inside the map, `rank < n`; the quantile from the ascending order statistic
-  x_ceil(p (s - 1)) of each map; Monte-Carlo with the same Gumbel noise on the host.
+  x_ceil(p (s - 1)) of each map; Monte-Carlo with the same exponential noise on the host.
 
 Results are checked against numpy's. Candidates of a size run interleaved (same background load);
 figures are medians.
@@ -57,11 +57,11 @@ def numpy_quantile(scores, groups, p):
     return scores >= threshold[groups]
 
 
-def numpy_monte_carlo(scores, groups, n, noise, eps=tj.strategies.DEFAULT_EPS):
+def numpy_monte_carlo(scores, groups, n, exponential, eps=tj.strategies.DEFAULT_EPS):
+    """The exponential race: the n largest weight / E of every map (E: Exp(1) noise)."""
     lowest = np.full(groups.max() + 1, np.inf, np.float32)
     np.minimum.at(lowest, groups, scores)
-    perturbed = np.log(scores - lowest[groups] + np.float32(eps)) + noise
-    return numpy_n_best(perturbed, groups, n)
+    return numpy_n_best((scores - lowest[groups] + np.float32(eps)) / exponential, groups, n)
 
 
 def run(sizes, repeats) -> list[Row]:
@@ -85,9 +85,12 @@ def run(sizes, repeats) -> list[Row]:
         top_kept = jax.jit(lambda s: lax.top_k(s, kept))
         sort = jax.jit(lambda s, g: lax.sort((g, -s, jnp.arange(len(s), dtype=jnp.int32)),
                                              num_keys=3))
-        # The Gumbel noise the kernel draws for this shape, for numpy's Monte-Carlo.
+        # The exponential noise E = -log(u) the kernel draws for this shape, for numpy's
+        # Monte-Carlo (from XLA's logarithm, as the kernel's, so that the draws are equal).
         width = tj._time.bucket(features)
-        noise = np.asarray(jax.random.gumbel(key, (1, width), jnp.float32))[0, :features]
+        uniform = jax.random.uniform(key, (1, width), jnp.float32,
+                                     minval=np.finfo(np.float32).tiny, maxval=1.0)
+        exponential = np.asarray(-jnp.log(uniform))[0, :features]
 
         calls = {
             "n_best": lambda: S.n_best(scores, N, groups, maps),
@@ -103,7 +106,7 @@ def run(sizes, repeats) -> list[Row]:
             "numpy n_best": lambda: numpy_n_best(scores, groups, N),
             "numpy n_best, ties": lambda: numpy_n_best(tied, groups, N),
             "numpy quantile": lambda: numpy_quantile(scores, groups, P),
-            "numpy monte_carlo": lambda: numpy_monte_carlo(scores, groups, N, noise),
+            "numpy monte_carlo": lambda: numpy_monte_carlo(scores, groups, N, exponential),
         }
         first = {name: time_interleaved({name: call}, 1)[name][0]
                  for name, call in calls.items() if not name.startswith("numpy")}

@@ -76,7 +76,9 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
                 ) -> jax.Array:
     """`n` distinct features of every map drawn without replacement with probability proportional
     to `score - min(score of the map) + eps` (roulette wheel), by Gumbel-top-k: the `n` best of
-    `log(weight) + Gumbel noise`. Deterministic for a `key` (a jax.random key) and the shape of
+    `log(weight) + Gumbel noise`, computed as its exponential, `weight / E` with E = -log(u) for
+    the uniforms u of `jax.random.gumbel` (see `_perturbed`). Deterministic for a `key` (a
+    jax.random key) and the shape of
     `scores`. Maps with at most `n` features keep them all. -inf scores have weight 0 (drawn only
     when nothing else is left); +inf scores are drawn first.
     """
@@ -148,52 +150,50 @@ def _quantile_want(scores, p, segments: _Segments):
 
 
 def _perturbed(scores, key, segments: _Segments, eps: float):
-    """[R F] log(score - min of the map + eps) + Gumbel noise: its top n are a roulette-wheel
-    draw without replacement."""
-    weights = _roulette_weights(scores.reshape(-1).astype(jnp.float32), segments, eps)
+    """[R F] float32 Monte-Carlo keys whose top n are a roulette-wheel draw without replacement:
+    Gumbel-top-k in its exponential form (the exponential race), weight x scale / E with
+    E = -log(u) for u = `jax.random.uniform(key, minval=tiny)`. That orders the features as
+    log(weight) + g orders them, with g = -log(E) the noise of `jax.random.gumbel` (the key is the
+    exponential of that one, scaled), at a third of the logarithms. scale: per map, the power of
+    two that brings its largest weight into [1, 2), so that no key overflows; a weight below
+    2**-126 of the largest counts as 0. On the CPU a C++ kernel computes the same bits (XLA:CPU
+    runs the threefry hash in a loop, far below memory speed)."""
+    flat = scores.reshape(-1).astype(jnp.float32)
     # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
     # changes the draw of a feature.
     rows, width = scores.shape
-    noise = _gumbel(key, (rows, bucket(width)))[:, :width]
-    return jnp.log(weights) + noise.reshape(-1)
-
-
-def _roulette_weights(flat, segments: _Segments, eps: float):
-    """[R F] score - (smallest finite score of the map) + eps; +inf scores weigh +inf, -inf 0."""
-    def xla(flat):
-        finite = jnp.isfinite(flat)
-        lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids,
-                                     segments.count)
-        return jnp.where(finite, flat - _per_feature(lowest, segments) + np.float32(eps),
-                         jnp.where(flat == jnp.inf, jnp.inf, 0.0))
-
-    if not _native.available():
-        return xla(flat)
-    return lax.platform_dependent(flat, default=xla, cpu=lambda flat: _native.roulette_weights(
-        flat, segments.ids, segments.sizes.reshape(-1), segments.listed, eps))
-
-
-def _gumbel(key, shape) -> jax.Array:
-    """float32 standard Gumbel noise: `jax.random.gumbel(key, shape)` (its default 'low' mode),
-    from bits drawn by the C++ kernel where it can draw jax.random's own (XLA:CPU runs the
-    threefry hash in a loop, 4x slower)."""
+    noise_width = bucket(width)
     key_data = _threefry_key_data(key)
     if key_data is None or not _native.available():
-        bits = jax.random.bits(key, shape, jnp.uint32)
-    else:
-        bits = lax.platform_dependent(
-            key_data, cpu=lambda data: _native.threefry_bits(data, shape),
-            default=lambda data: jax.random.bits(key, shape, jnp.uint32))
-    # jax.random.uniform(key, shape, minval=tiny, maxval=1.0), then -log(-log(u)).
-    tiny = jnp.float32(np.finfo(np.float32).tiny)
-    floats = lax.bitcast_convert_type((bits >> 9) | np.uint32(0x3F800000), jnp.float32) - 1.0
-    uniform = lax.max(tiny, floats * (jnp.float32(1.0) - tiny) + tiny)
-    return -jnp.log(-jnp.log(uniform))
+        return _perturbed_xla(flat, key, segments, eps, noise_width)
+    return lax.platform_dependent(
+        flat, default=lambda flat: _perturbed_xla(flat, key, segments, eps, noise_width),
+        cpu=lambda flat: _native.monte_carlo_keys(flat, segments.ids, segments.sizes.reshape(-1),
+                                                  segments.listed, key_data, width, noise_width,
+                                                  eps))
+
+
+def _perturbed_xla(flat, key, segments: _Segments, eps: float, noise_width: int):
+    """`_perturbed` of the scores flat [R F], with the noise drawn for rows of noise_width."""
+    eps = np.float32(eps)
+    finite = jnp.isfinite(flat)
+    lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids, segments.count)
+    highest = jax.ops.segment_max(jnp.where(finite, flat, -jnp.inf), segments.ids,
+                                  segments.count)
+    weights = jnp.where(finite, flat - _per_feature(lowest, segments) + eps,
+                        jnp.where(flat == jnp.inf, jnp.inf, 0.0))
+    exponent = (lax.bitcast_convert_type(highest - lowest + eps, jnp.uint32) >> 23) & 0xFF
+    scale = lax.bitcast_convert_type((254 - jnp.clip(exponent, 1, 253)) << 23, jnp.float32)
+    rows = flat.shape[0] // segments.width
+    uniform = jax.random.uniform(key, (rows, noise_width), jnp.float32,
+                                 minval=np.finfo(np.float32).tiny, maxval=1.0)
+    return weights * _per_feature(scale, segments) / -jnp.log(
+        uniform[:, :segments.width].reshape(-1))
 
 
 def _threefry_key_data(key):
     """The two uint32 words of a threefry2x32 key whose bits jax.random draws as the C++ kernel
-    does (jax_threefry_partitionable), else None."""
+    does (jax_threefry_partitionable), else None (the noise is then drawn by jax.random)."""
     if not jax.config.jax_threefry_partitionable:
         return None
     if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):

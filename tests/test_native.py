@@ -106,23 +106,37 @@ def test_keep_equals_the_radix_select(listed, ties):
 
 
 @pytest.mark.parametrize("listed", [True, False])
-def test_roulette_weights_equal_the_xla_weights(listed):
+@pytest.mark.parametrize("key", [jax.random.key(3), jax.random.PRNGKey(5),
+                                 jax.random.fold_in(jax.random.key(2**31 + 5), 11)],
+                         ids=["key", "raw key", "folded key"])
+def test_monte_carlo_keys_equal_the_xla_keys(listed, key):
+    """Bit for bit, with rows narrower than the noise's (its bucketed width), empty maps, maps
+    without a finite score, scores spanning the float32 range, and subnormal weights."""
     rng = np.random.default_rng(int(listed))
     groups = rng.integers(0, 30, 5000)
     groups = np.sort(groups) if listed else groups
     groups[groups == 4] = 5  # an empty map
-    values = rng.normal(size=(2, 5000)).astype(np.float32)
+    values = rng.normal(size=(3, 5000)).astype(np.float32)
     values[0, :9] = [np.inf, -np.inf, np.inf, 3.0, -np.inf, 1e30, -1e30, 0.0, -0.0]
     values[1, groups == 6] = -np.inf  # a map without a finite score
+    values[1, groups == 7] = rng.choice([-3e38, 3e38, 1e-40, 2e-38, 1.0], (groups == 7).sum())
+    values[2, groups == 8] = rng.normal(size=(groups == 8).sum()) * np.float32(1e-37)
     segments = strategies._segments(values.shape, jnp.asarray(groups.astype(np.int32)), 30)
-    flat = jnp.asarray(values).reshape(-1)
-    native = strategies._roulette_weights(flat, segments, 1e-6)
-    finite = np.isfinite(values)
-    lowest = np.asarray(jax.ops.segment_min(jnp.where(finite.reshape(-1), flat, jnp.inf),
-                                            segments.ids, segments.count))
-    expected = np.where(finite.reshape(-1), flat - lowest[np.asarray(segments.ids)]
-                        + np.float32(1e-6), np.where(flat == np.inf, np.inf, 0.0))
-    np.testing.assert_array_equal(np.asarray(native), expected.astype(np.float32))
+    scores = jnp.asarray(values)
+    native = strategies._perturbed(scores, key, segments, 1e-6)
+    xla = strategies._perturbed_xla(scores.reshape(-1), key, segments, 1e-6, 8192)
+    np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
+
+
+def test_monte_carlo_logarithms_are_xla_logarithms():
+    """Equal weights: every key is the weight over -log(u), for 2**22 uniforms u."""
+    features = 1 << 22
+    segments = strategies._segments((1, features), None, 1)
+    scores = jnp.zeros((1, features), jnp.float32)
+    key = jax.random.key(9)
+    native = strategies._perturbed(scores, key, segments, 1.0)
+    xla = strategies._perturbed_xla(scores.reshape(-1), key, segments, 1.0, features)
+    np.testing.assert_array_equal(np.asarray(native), np.asarray(xla))
 
 
 @pytest.mark.parametrize("listed", [True, False])
@@ -136,20 +150,6 @@ def test_segment_sizes_equal_the_xla_sizes(listed, count):
                            minlength=50)
     np.testing.assert_array_equal(np.asarray(sizes), expected)
     assert bool(is_listed) == bool(np.all(np.diff(np.asarray(ids)) >= 0))
-
-
-@pytest.mark.parametrize("shape", [(5,), (3, 1000), (2, 70000)])
-def test_threefry_bits_are_jax_random_bits(shape):
-    for seed in (0, 1, 2**31 + 5):
-        key = jax.random.fold_in(jax.random.key(seed), 11)
-        native = _native.threefry_bits(jax.random.key_data(key), shape)
-        np.testing.assert_array_equal(np.asarray(native), np.asarray(jax.random.bits(key, shape)))
-
-
-def test_monte_carlo_noise_is_jax_random_gumbel():
-    for key in (jax.random.key(3), jax.random.PRNGKey(5), jax.random.key(1, impl="rbg")):
-        np.testing.assert_array_equal(np.asarray(strategies._gumbel(key, (2, 4096))),
-                                      np.asarray(jax.random.gumbel(key, (2, 4096))))
 
 
 def test_kernels_run_under_vmap():

@@ -199,6 +199,39 @@ def test_monte_carlo_single_draws_follow_the_roulette_wheel():
     np.testing.assert_array_equal(np.asarray(draws).sum(axis=1), 3)  # one per map, every key
 
 
+def test_monte_carlo_is_gumbel_top_k_with_jax_random_gumbel_noise():
+    """Every map's draw is its n best log(weight) + g, with g the noise of jax.random.gumbel
+    (recomputed here in float64 from the same uniforms), wherever float32 can tell the n-th of
+    those keys from the next: also for weights spanning the whole float32 range."""
+    rng = np.random.default_rng(8)
+    features, size, n = 100_000, 200, 20
+    groups = np.arange(features) // size
+    scores = rng.normal(size=features).astype(np.float32)
+    scores[groups == 3] = rng.uniform(-1.5e38, 1.5e38, size).astype(np.float32)
+    key = jax.random.key(4)
+    keep = np.asarray(S.monte_carlo(scores, n, key, groups))
+    # The noise of the features of a row: its first F of the row's bucketed width.
+    noise_shape = (1, tj._time.bucket(features))
+    uniform = np.asarray(jax.random.uniform(key, noise_shape, jnp.float32,
+                                            minval=np.finfo(np.float32).tiny, maxval=1.0))
+    gumbel = -np.log(-np.log(uniform[0, :features].astype(np.float64)))
+    np.testing.assert_allclose(gumbel, np.asarray(jax.random.gumbel(key, noise_shape))[
+        0, :features], atol=2e-5)
+    ambiguous = 0
+    for group in range(features // size):
+        members = np.flatnonzero(groups == group)
+        lowest = scores[members].min()
+        weights = (scores[members] - lowest) + np.float32(S.DEFAULT_EPS)
+        keys = np.log(weights.astype(np.float64)) + gumbel[members]
+        order = np.argsort(-keys)
+        if keys[order[n - 1]] - keys[order[n]] < 1e-5:
+            ambiguous += 1
+            continue
+        np.testing.assert_array_equal(np.flatnonzero(keep[members]), np.sort(order[:n]),
+                                      err_msg=f"map {group}")
+    assert ambiguous <= 5
+
+
 def test_monte_carlo_takes_minus_infinity_only_when_nothing_else_is_left():
     scores = np.array([-np.inf, 1.0, -np.inf, 2.0], np.float32)
     keep = np.asarray(S.monte_carlo(scores, 2, jax.random.key(3)))

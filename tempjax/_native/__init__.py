@@ -1,7 +1,7 @@
 """C++ CPU kernels, called from compiled JAX code through the XLA FFI, for the passes XLA:CPU
 runs far below memory speed: the sliding average's per-map weighted sum (a gather fused into a
 reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, and
-jax.random's threefry bits (a loop of 20 rounds) for the Monte-Carlo noise.
+the Monte-Carlo keys (jax.random's threefry bits, a loop of 20 rounds, and their logarithms).
 
 The kernels are compiled on first use with the machine's C++ compiler (`$CXX`, else c++, g++ or
 clang++), for its CPU, against the FFI headers of the installed jaxlib, into
@@ -33,7 +33,7 @@ from .._cache import default_cache_folder
 
 _SOURCE = "kernels.cc"
 _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempjax_keep_f32",
-            "tempjax_roulette_weights", "tempjax_segment_sizes", "tempjax_threefry_bits")
+            "tempjax_monte_carlo_keys", "tempjax_segment_sizes")
 _COMPILERS = ("c++", "g++", "clang++")
 _lock = threading.Lock()
 _loaded: bool | None = None
@@ -91,16 +91,19 @@ def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
         jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
 
 
-def roulette_weights(values: jax.Array, segment: jax.Array, sizes: jax.Array,
-                     listed: jax.Array, eps: float) -> jax.Array:
-    """[N] float32 weights of the Monte-Carlo strategy: value - (smallest finite value of its
-    segment) + eps for finite values, +inf for +inf, 0 for -inf; segment, sizes and listed as for
-    `keep`."""
+def monte_carlo_keys(values: jax.Array, segment: jax.Array, sizes: jax.Array,
+                     listed: jax.Array, key_data: jax.Array, width: int, noise_width: int,
+                     eps: float) -> jax.Array:
+    """[N] float32 Monte-Carlo keys of `tempjax.strategies._perturbed`, bit for bit, for values [N]
+    in rows of `width` whose noise is drawn for rows of `noise_width`, a threefry2x32 key given as
+    its two uint32 words `key_data` (jax_threefry_partitionable on, JAX's default), and segment,
+    sizes and listed as for `keep`."""
     _require()
     result = jax.ShapeDtypeStruct(values.shape, jnp.float32)
-    return jax.ffi.ffi_call("tempjax_roulette_weights", result, vmap_method="sequential")(
+    return jax.ffi.ffi_call("tempjax_monte_carlo_keys", result, vmap_method="sequential")(
         values.astype(jnp.float32), segment.astype(jnp.int32), sizes.astype(jnp.int32),
-        jnp.asarray(listed, jnp.bool_), eps=np.float32(eps))
+        jnp.asarray(listed, jnp.bool_), key_data.astype(jnp.uint32), width=np.int64(width),
+        noise_width=np.int64(noise_width), eps=np.float32(eps))
 
 
 def segment_sizes(segment: jax.Array, count: int):
@@ -110,15 +113,6 @@ def segment_sizes(segment: jax.Array, count: int):
     results = (jax.ShapeDtypeStruct((count,), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
     return jax.ffi.ffi_call("tempjax_segment_sizes", results, vmap_method="sequential")(
         segment.astype(jnp.int32))
-
-
-def threefry_bits(key_data: jax.Array, shape) -> jax.Array:
-    """`jax.random.bits(key, shape)` (uint32) of a threefry2x32 key given as its two uint32 words
-    `key_data`, with jax_threefry_partitionable on (JAX's defaults): bit for bit the same."""
-    _require()
-    result = jax.ShapeDtypeStruct(tuple(shape), jnp.uint32)
-    return jax.ffi.ffi_call("tempjax_threefry_bits", result, vmap_method="sequential")(
-        key_data.astype(jnp.uint32))
 
 
 def _require() -> None:
@@ -168,8 +162,10 @@ def _compiled() -> Path:
         source_path.write_bytes(source)
         output = Path(scratch) / library.name
         errors = ""
-        # Tuned for this CPU where the compiler can; else for the architecture's baseline.
-        for tuning in (["-march=native"], []):
+        # Tuned for this CPU where the compiler can (with full-width vectors where it has
+        # AVX-512: the Monte-Carlo keys take a fifth less time); else for the architecture's
+        # baseline.
+        for tuning in (["-march=native", "-mprefer-vector-width=512"], ["-march=native"], []):
             built = subprocess.run([compiler, *tuning, *flags, str(source_path), "-o", str(output)],
                                    capture_output=True, text=True, timeout=600)
             if built.returncode == 0:

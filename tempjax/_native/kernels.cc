@@ -1,6 +1,6 @@
 // CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
 // states (sliding average), the histogram vote, the per-map selection of the strategies and
-// jax.random's threefry bits (Monte-Carlo noise). Called from compiled JAX code through the XLA
+// their Monte-Carlo keys (jax.random's threefry bits and XLA's logarithm). Called from compiled JAX code through the XLA
 // FFI; each computes what its pure-JAX counterpart computes (tempjax/models/sliding.py,
 // tempjax/heading.py, tempjax/strategies.py), which serves other platforms and machines without
 // a C++ compiler.
@@ -19,12 +19,23 @@
 #if defined(__AVX512F__)
 #include <immintrin.h>
 #endif
+#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__) && defined(__BMI2__)
+#define TEMPJAX_AVX512 1
+#endif
 
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
+
+template <typename To, typename From>
+inline To BitCast(From value) {
+  static_assert(sizeof(To) == sizeof(From));
+  To result;
+  std::memcpy(&result, &value, sizeof result);
+  return result;
+}
 
 // Splits [0, count) into `chunks` ranges (ParallelFor's split): range `chunk`.
 inline std::pair<int64_t, int64_t> Range(int64_t count, int64_t chunks, int64_t chunk) {
@@ -215,7 +226,7 @@ void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int3
     float sum = 0.0f;
     int32_t count = 0;
     int64_t k = run;
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__)
+#ifdef TEMPJAX_AVX512
     const __m512 at = _mm512_set1_ps(map_centre), within = _mm512_set1_ps(tolerance);
     const __m128i one = _mm_set1_epi8(1);
     __m512 sums16 = _mm512_setzero_ps();
@@ -332,64 +343,122 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
   return ffi::Error::Success();
 }
 
-// The `want`-th largest key of keys[0..size) (want in [1, size]), fixed bit by bit from the top:
-// each bit costs one count of the keys at or above the candidate, a loop that vectorises. Once
-// exactly `want` keys are at or above a candidate, the answer is the smallest of them: for
-// scattered keys that happens after about log2(size) bits instead of 32.
-uint32_t LargestAt(const uint32_t* keys, int64_t size, int64_t want) {
-  // Bits above the highest one where the segment's keys differ are those of every key.
-  uint32_t low = ~uint32_t{0}, high = 0;
+#ifdef TEMPJAX_AVX512
+// The first `count` (< 16) lanes.
+inline __mmask16 FirstLanes(int64_t count) {
+  return static_cast<__mmask16>((1u << count) - 1);
+}
+#endif
+
+// How many of keys[0..size) are >= bound.
+inline int32_t CountAtLeast(const uint32_t* keys, int64_t size, uint32_t bound) {
+  int32_t count = 0;
+  int64_t i = 0;
+#ifdef TEMPJAX_AVX512
+  const __m512i bounds = _mm512_set1_epi32(static_cast<int32_t>(bound));
+  for (; i + 16 <= size; i += 16)
+    count += __builtin_popcount(_mm512_cmpge_epu32_mask(_mm512_loadu_si512(keys + i), bounds));
+  if (i < size) {
+    const __mmask16 rest = FirstLanes(size - i);
+    count += __builtin_popcount(_mm512_mask_cmpge_epu32_mask(
+        rest, _mm512_maskz_loadu_epi32(rest, keys + i), bounds));
+    i = size;
+  }
+#endif
+  for (; i < size; ++i) count += keys[i] >= bound;
+  return count;
+}
+
+// keep[i] = keys[i] >= bound for i in [0, size).
+inline void MarkAtLeast(const uint32_t* keys, int64_t size, uint32_t bound, bool* keep) {
+  int64_t i = 0;
+#ifdef TEMPJAX_AVX512
+  const __m512i bounds = _mm512_set1_epi32(static_cast<int32_t>(bound));
+  const __m128i ones = _mm_set1_epi8(1);
+  for (; i + 16 <= size; i += 16)
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(keep + i),
+                     _mm_maskz_mov_epi8(_mm512_cmpge_epu32_mask(
+                                            _mm512_loadu_si512(keys + i), bounds), ones));
+  if (i < size) {
+    const __mmask16 rest = FirstLanes(size - i);
+    const __mmask16 marked = _mm512_mask_cmpge_epu32_mask(
+        rest, _mm512_maskz_loadu_epi32(rest, keys + i), bounds);
+    _mm_mask_storeu_epi8(keep + i, rest, _mm_maskz_mov_epi8(marked, ones));
+    i = size;
+  }
+#endif
+  for (; i < size; ++i) keep[i] = keys[i] >= bound;
+}
+
+// Where the `want` largest of keys[0..size) (want in [1, size)) start, fixed bit by bit from the
+// top: each bit costs one count of the keys at or above the candidate. Returns (bound, exact):
+// exact where exactly `want` keys are >= bound (for scattered keys that happens after about
+// log2(size) bits instead of 32), else bound is the want-th largest key and some keys equal it.
+std::pair<uint32_t, bool> LargestAt(const uint32_t* keys, int64_t size, int64_t want) {
+  // Bits above the highest one where the segment's keys differ, and below the lowest one, are
+  // those of every key.
+  uint32_t low = ~uint32_t{0}, high = 0, differing = 0;
   for (int64_t i = 0; i < size; ++i) {
     low = std::min(low, keys[i]);
     high = std::max(high, keys[i]);
+    differing |= keys[i] ^ keys[0];
   }
-  const uint32_t differing = low ^ high;
-  if (differing == 0) return low;
-  const int top = 31 - __builtin_clz(differing);
+  if (differing == 0) return {low, false};
+  const int top = 31 - __builtin_clz(differing), bottom = __builtin_ctz(differing);
   uint32_t threshold = low & ~((uint32_t{2} << top) - 1);
   const int32_t needed = static_cast<int32_t>(want);
-  for (int bit = top; bit >= 0; --bit) {
+  for (int bit = top; bit >= bottom; --bit) {
     const uint32_t candidate = threshold | (uint32_t{1} << bit);
-    int32_t at_least = 0;
-    for (int64_t i = 0; i < size; ++i) at_least += keys[i] >= candidate;
-    if (at_least < needed) continue;
-    threshold = candidate;
-    if (at_least == needed) {
-      uint32_t smallest = ~uint32_t{0};
-      for (int64_t i = 0; i < size; ++i)
-        smallest = std::min(smallest, keys[i] >= candidate ? keys[i] : ~uint32_t{0});
-      return smallest;
-    }
+    const int32_t at_least = CountAtLeast(keys, size, candidate);
+    if (at_least == needed) return {candidate, true};
+    // Without a branch: whether a random key's bit is set is not predictable.
+    threshold = at_least > needed ? candidate : threshold;
   }
-  return threshold;
+  return {threshold | (keys[0] & ((uint32_t{1} << bottom) - 1)), false};
 }
 
-// Marks the `want` largest of keys[0..size), in index order among equal keys, or every key equal
-// to the threshold with `ties`: key i is feature index[i] (positions, ascending) of `keep` where
-// Indexed, else feature i.
+// Marks the `want` largest (want in [1, size)) of keys[0..size), in index order among equal keys,
+// or every key equal to the threshold with `ties`: key i is feature index[i] (positions,
+// ascending) of `keep` where Indexed, else feature i.
 template <bool Indexed>
 void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64_t want,
                  bool ties, bool* keep) {
   auto at = [&](int64_t i) -> bool& { return keep[Indexed ? index[i] : i]; };
-  if (want <= 0) return;
-  if (want >= size) {
-    for (int64_t i = 0; i < size; ++i) at(i) = true;
-    return;
-  }
-  const uint32_t threshold = LargestAt(keys, size, want);
+  auto mark_at_least = [&](uint32_t bound) {
+    if constexpr (Indexed) {
+      for (int64_t i = 0; i < size; ++i) at(i) = keys[i] >= bound;
+    } else {
+      MarkAtLeast(keys, size, bound, keep);
+    }
+  };
+  const auto [threshold, exact] = LargestAt(keys, size, want);
+  if (exact) return mark_at_least(threshold);
   int32_t above = 0, equal = 0;
   for (int64_t i = 0; i < size; ++i) {
     above += keys[i] > threshold;
     equal += keys[i] == threshold;
   }
   const int64_t equal_needed = want - above;
-  if (ties || equal_needed >= equal) {
-    for (int64_t i = 0; i < size; ++i) at(i) = keys[i] >= threshold;
-    return;
-  }
+  if (ties || equal_needed >= equal) return mark_at_least(threshold);
   // Only some of the keys at the threshold: the first ones.
-  int64_t left = equal_needed;
-  for (int64_t i = 0; i < size; ++i) {
+  int64_t left = equal_needed, i = 0;
+#ifdef TEMPJAX_AVX512
+  if constexpr (!Indexed) {
+    const __m512i at_threshold = _mm512_set1_epi32(static_cast<int32_t>(threshold));
+    const __m128i ones = _mm_set1_epi8(1);
+    for (; i + 16 <= size; i += 16) {
+      const __m512i block = _mm512_loadu_si512(keys + i);
+      const uint32_t equal = _mm512_cmpeq_epu32_mask(block, at_threshold);
+      const int32_t equal_count = __builtin_popcount(equal);
+      // The lowest `left` of the equal lanes.
+      const uint32_t taken = equal_count <= left ? equal : _pdep_u32((1u << left) - 1, equal);
+      left -= __builtin_popcount(taken);
+      const __mmask16 kept = _mm512_cmpgt_epu32_mask(block, at_threshold) | taken;
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(keep + i), _mm_maskz_mov_epi8(kept, ones));
+    }
+  }
+#endif
+  for (; i < size; ++i) {
     const bool is_equal = keys[i] == threshold;
     at(i) = keys[i] > threshold || (is_equal && left > 0);
     left -= is_equal;
@@ -412,8 +481,7 @@ inline uint32_t KeyOf(uint32_t key) { return key; }
 inline uint32_t KeyOf(float value) {
   if (value != value) return 0;
   if (std::fabs(value) < std::numeric_limits<float>::min()) value = 0.0f;
-  uint32_t bits;
-  std::memcpy(&bits, &value, sizeof bits);
+  const uint32_t bits = BitCast<uint32_t>(value);
   return (bits & 0x80000000u) ? ~bits : (bits | 0x80000000u);
 }
 
@@ -442,11 +510,9 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S
   const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
   if (!starts)
     return ffi::Error::InvalidArgument("keep: the segment sizes add up to more than the keys");
-  std::unique_ptr<int64_t[]> order;
-  std::unique_ptr<uint32_t[]> sorted_keys;
   if (!in_place) {
-    order.reset(new int64_t[count]);
-    sorted_keys.reset(new uint32_t[count]);
+    std::unique_ptr<int64_t[]> order(new int64_t[count]);
+    std::unique_ptr<uint32_t[]> sorted_keys(new uint32_t[count]);
     std::unique_ptr<int64_t[]> next(new int64_t[segments]);
     std::copy(starts.get(), starts.get() + segments, next.get());
     for (int64_t i = 0; i < count; ++i) {
@@ -456,83 +522,38 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S
       order[at] = i;
       sorted_keys[at] = KeyOf(key[i]);
     }
+    ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+      for (int64_t s = begin; s < end; ++s) {
+        const int64_t first = starts[s], size = starts[s + 1] - first;
+        if (wanted[s] >= size) {
+          for (int64_t i = first; i < first + size; ++i) kept[order[i]] = true;
+        } else if (wanted[s] > 0) {
+          KeepLargest<true>(sorted_keys.get() + first, order.get() + first, size, wanted[s],
+                            keep_ties, kept);
+        }
+      }
+    });
+    return ffi::Error::Success();
   }
   constexpr bool kUnsigned = Type == ffi::DataType::U32;
   ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
     std::vector<uint32_t> scratch;  // a listed segment's keys, where they must be taken
     for (int64_t s = begin; s < end; ++s) {
-      const int64_t start = starts[s], size = starts[s + 1] - start;
-      if (!in_place) {
-        KeepLargest<true>(sorted_keys.get() + start, order.get() + start, size, wanted[s],
-                          keep_ties, kept);
+      const int64_t first = starts[s], size = starts[s + 1] - first;
+      if (wanted[s] >= size) {
+        std::fill(kept + first, kept + first + size, true);
         continue;
       }
+      if (wanted[s] <= 0) continue;
       const uint32_t* segment_keys;
       if constexpr (kUnsigned) {
-        segment_keys = key + start;
+        segment_keys = key + first;
       } else {
         scratch.resize(size);
-        for (int64_t i = 0; i < size; ++i) scratch[i] = KeyOf(key[start + i]);
+        for (int64_t i = 0; i < size; ++i) scratch[i] = KeyOf(key[first + i]);
         segment_keys = scratch.data();
       }
-      KeepLargest<false>(segment_keys, nullptr, size, wanted[s], keep_ties, kept + start);
-    }
-  });
-  return ffi::Error::Success();
-}
-
-// The roulette-wheel weights of tempjax.strategies._roulette_weights: for values [N] float32 in
-// segments (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep), weight = value -
-// (smallest finite value of its segment) + eps for a finite value, +inf for +inf, 0 for -inf
-// and NaN; a feature outside every segment gets 0.
-ffi::Error RouletteWeights(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
-                           ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
-                           ffi::Buffer<ffi::PRED> listed, float eps,
-                           ffi::ResultBuffer<ffi::F32> weights) {
-  const int64_t count = values.element_count(), segments = sizes.element_count();
-  if (segment.element_count() != count || listed.element_count() != 1)
-    return ffi::Error::InvalidArgument("roulette_weights: values and segment [N], sizes [S], "
-                                       "listed []");
-  const float* value = values.typed_data();
-  const int32_t* id = segment.typed_data();
-  float* weight = weights->typed_data();
-  const float infinity = std::numeric_limits<float>::infinity();
-  // Written so that the loops below vectorise: |v| < inf is "finite" (false for NaN).
-  auto weigh = [=](float v, float lowest) {
-    return std::fabs(v) < infinity ? (v - lowest) + eps : (v == infinity ? infinity : 0.0f);
-  };
-  if (!listed.typed_data()[0]) {
-    std::unique_ptr<float[]> lowest(new float[segments]);
-    std::fill(lowest.get(), lowest.get() + segments, infinity);
-    for (int64_t i = 0; i < count; ++i)
-      if (id[i] >= 0 && id[i] < segments && std::fabs(value[i]) < infinity)
-        lowest[id[i]] = std::min(lowest[id[i]], value[i]);
-    for (int64_t i = 0; i < count; ++i)
-      weight[i] = id[i] >= 0 && id[i] < segments ? weigh(value[i], lowest[id[i]]) : 0.0f;
-    return ffi::Error::Success();
-  }
-  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
-  if (!starts)
-    return ffi::Error::InvalidArgument(
-        "roulette_weights: the sizes add up to more than the values");
-  std::fill(weight + starts[segments], weight + count, 0.0f);
-  ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
-    for (int64_t s = begin; s < end; ++s) {
-      const int64_t first = starts[s], stop = starts[s + 1];
-      constexpr int kLanes = 16;
-      float lanes[kLanes];
-      std::fill(lanes, lanes + kLanes, infinity);
-      int64_t i = first;
-      for (; i + kLanes <= stop; i += kLanes)
-        for (int lane = 0; lane < kLanes; ++lane) {
-          const float v = value[i + lane];
-          lanes[lane] = std::min(lanes[lane], std::fabs(v) < infinity ? v : infinity);
-        }
-      float lowest = infinity;
-      for (; i < stop; ++i)
-        lowest = std::min(lowest, std::fabs(value[i]) < infinity ? value[i] : infinity);
-      for (float lane : lanes) lowest = std::min(lowest, lane);
-      for (i = first; i < stop; ++i) weight[i] = weigh(value[i], lowest);
+      KeepLargest<false>(segment_keys, nullptr, size, wanted[s], keep_ties, kept + first);
     }
   });
   return ffi::Error::Success();
@@ -552,10 +573,24 @@ ffi::Error SegmentSizes(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> segment,
     const auto [begin, end] = Range(count, parts, part);
     int32_t* part_counts = counts.get() + part * segments;
     bool in_order = true;
-    for (int64_t i = begin; i < end; ++i) {
+    // Run by run: one increment per feature would wait on the last one for the same segment.
+    for (int64_t i = begin; i < end;) {
       const int32_t s = id[i];
-      if (s >= 0 && s < segments) ++part_counts[s];
-      in_order &= i == begin || id[i - 1] <= s;
+      int64_t stop = i + 1;
+#ifdef TEMPJAX_AVX512
+      const __m512i run = _mm512_set1_epi32(s);
+      for (; stop + 16 <= end; stop += 16) {
+        const uint32_t other = _mm512_cmpneq_epi32_mask(_mm512_loadu_si512(id + stop), run);
+        if (other) {
+          stop += __builtin_ctz(other);
+          break;
+        }
+      }
+#endif
+      while (stop < end && id[stop] == s) ++stop;
+      if (s >= 0 && s < segments) part_counts[s] += static_cast<int32_t>(stop - i);
+      in_order &= i == begin || id[i - 1] < s;
+      i = stop;
     }
     ordered[part] = in_order;
   });
@@ -579,33 +614,182 @@ inline uint32_t RotateLeft(uint32_t value, int bits) {
   return (value << bits) | (value >> (32 - bits));
 }
 
-// jax.random.bits(key, shape) for a threefry2x32 key with jax_threefry_partitionable (JAX's
-// defaults): element i is the xor of the two words of Threefry-2x32 (20 rounds) of the counter
-// (i >> 32, i & 0xffffffff). Bit for bit what XLA computes, in a loop the compiler vectorises.
-ffi::Error ThreefryBits(ffi::ThreadPool pool, ffi::Buffer<ffi::U32> key,
-                        ffi::ResultBuffer<ffi::U32> bits) {
-  if (key.element_count() != 2)
-    return ffi::Error::InvalidArgument("threefry_bits: the key is two uint32 words");
+// jax.random.bits(key, shape) element `counter` for a threefry2x32 key (schedule: its two words
+// and their parity word) with jax_threefry_partitionable (JAX's defaults): the xor of the two
+// words of Threefry-2x32 (20 rounds) of the counter (counter >> 32, counter & 0xffffffff).
+inline uint32_t ThreefryBits(const uint32_t* schedule, uint64_t counter) {
+  uint32_t x0 = static_cast<uint32_t>(counter >> 32) + schedule[0];
+  uint32_t x1 = static_cast<uint32_t>(counter) + schedule[1];
+  static constexpr int kRotations[2][4] = {{13, 15, 26, 6}, {17, 29, 16, 24}};
+  for (int group = 0; group < 5; ++group) {
+    for (int round = 0; round < 4; ++round) {
+      x0 += x1;
+      x1 = RotateLeft(x1, kRotations[group % 2][round]);
+      x1 ^= x0;
+    }
+    x0 += schedule[(group + 1) % 3];
+    x1 += schedule[(group + 2) % 3] + static_cast<uint32_t>(group + 1);
+  }
+  return x0 ^ x1;
+}
+
+// XLA:CPU's float32 natural logarithm, bit for bit: the Cephes polynomial its code generator
+// emits, with the same multiply-adds fused (checked against jnp.log on every float32, jaxlib
+// 0.10), so that the noise here is the noise of the pure-JAX kernel. Subnormal inputs count as
+// 0, as XLA flushes them; log(0) = -inf, log(+inf) = +inf, NaN for the rest below 0 and NaN.
+inline float Log(float input) {
+  const float smallest = std::numeric_limits<float>::min();
+  const float infinity = std::numeric_limits<float>::infinity();
+  // Selects on whole words, so that loops calling this vectorise.
+  auto where = [](bool condition, uint32_t yes, uint32_t no) {
+    const uint32_t mask = 0u - static_cast<uint32_t>(condition);
+    return (yes & mask) | (no & ~mask);
+  };
+  const uint32_t bits = BitCast<uint32_t>(input > smallest ? input : smallest);
+  const float mantissa = BitCast<float>((bits & 0x807FFFFFu) | 0x3F000000u);  // in [0.5, 1)
+  const bool below = mantissa < BitCast<float>(0x3F3504F3u);                   // sqrt(1/2)
+  const float x = (mantissa - 1.0f) + BitCast<float>(where(below, BitCast<uint32_t>(mantissa), 0));
+  const float exponent = (1.0f + static_cast<float>(static_cast<int32_t>(bits >> 23) - 127)) -
+                         BitCast<float>(where(below, 0x3F800000u, 0));
+  const float x2 = x * x, x3 = x2 * x;
+  auto constant = [](uint32_t word) { return BitCast<float>(word); };
+  float y0 = std::fma(x, constant(0x3D9021BBu), constant(0xBDEBD1B8u));
+  float y1 = std::fma(x, constant(0xBDFE5D4Fu), constant(0x3E11E9BFu));
+  float y2 = std::fma(x, constant(0x3E4CCEACu), constant(0xBE7FFFFCu));
+  y0 = std::fma(y0, x, constant(0x3DEF251Au));
+  y1 = std::fma(y1, x, constant(0xBE2AAE50u));
+  y2 = std::fma(y2, x, constant(0x3EAAAAAAu));
+  float y = std::fma(std::fma(y0, x3, y1), x3, y2);
+  y = std::fma(y, x3, constant(0xB95E8083u) * exponent);
+  const float result = std::fma(constant(0x3F318000u), exponent, std::fma(-0.5f, x2, x) + y);
+  const uint32_t word = where(!(input > 0.0f), 0xFFFFFFFFu, BitCast<uint32_t>(result));
+  return BitCast<float>(where(std::fabs(input) < smallest, 0xFF800000u,
+                              where(input == infinity, 0x7F800000u, word)));
+}
+
+// x, or 0 where x is subnormal (XLA:CPU flushes subnormal results).
+inline float Flushed(float x) { return std::fabs(x) < std::numeric_limits<float>::min() ? 0.0f : x; }
+
+// The power of two that brings a map's largest roulette weight into [1, 2) ([2, 4) at the top
+// exponent), so that the keys w / E neither overflow nor underflow.
+inline float WeightScale(float largest) {
+  const uint32_t exponent = (BitCast<uint32_t>(largest) >> 23) & 0xFFu;
+  return BitCast<float>((254u - std::clamp(exponent, 1u, 253u)) << 23);
+}
+
+// The Monte-Carlo key of tempjax.strategies._perturbed: (weight x scale) / E, with the roulette
+// weight value - lowest + eps of a finite value (lowest: the smallest finite value of its
+// segment), +inf for +inf, 0 for -inf and NaN, and E = -log(u) for the uniform u in [tiny, 1)
+// of jax.random.uniform that `bits` give.
+inline float MonteCarloKey(float value, float lowest, float scale, float eps, uint32_t bits) {
+  const float infinity = std::numeric_limits<float>::infinity();
+  const float finite_weight = (value - lowest) + eps;
+  const float weight = std::fabs(value) < infinity ? finite_weight
+                                                   : (value == infinity ? infinity : 0.0f);
+  const float tiny = std::numeric_limits<float>::min();
+  const float uniform = std::max(tiny, (BitCast<float>((bits >> 9) | 0x3F800000u) - 1.0f) + tiny);
+  return Flushed(Flushed(weight * scale) / -Log(uniform));
+}
+
+// keys[i] = MonteCarloKey(values[i], lowest, scale, eps, bits of noise element counter + i) for
+// i in [0, size), with (lowest, scale) = parameters(i) (a loop of its own, so that it
+// vectorises).
+template <typename Parameters>
+void MonteCarloRange(const float* __restrict values, int64_t size, float eps,
+                     const uint32_t* schedule, uint64_t counter, const Parameters& parameters,
+                     float* __restrict keys) {
+  const uint32_t words[3] = {schedule[0], schedule[1], schedule[2]};
+  for (int64_t i = 0; i < size; ++i) {
+    const auto [lowest, scale] = parameters(i);
+    keys[i] = MonteCarloKey(values[i], lowest, scale, eps, ThreefryBits(words, counter + i));
+  }
+}
+
+// (smallest, largest) finite value of values[0..size) ((+inf, -inf) if none), in 16 lanes that
+// vectorise.
+std::pair<float, float> FiniteRange(const float* values, int64_t size) {
+  const float infinity = std::numeric_limits<float>::infinity();
+  constexpr int kLanes = 16;
+  float low[kLanes], high[kLanes];
+  std::fill(low, low + kLanes, infinity);
+  std::fill(high, high + kLanes, -infinity);
+  auto include = [&](int lane, float v) {
+    const bool finite = std::fabs(v) < infinity;
+    low[lane] = std::min(low[lane], finite ? v : infinity);
+    high[lane] = std::max(high[lane], finite ? v : -infinity);
+  };
+  int64_t i = 0;
+  for (; i + kLanes <= size; i += kLanes)
+    for (int lane = 0; lane < kLanes; ++lane) include(lane, values[i + lane]);
+  for (int lane = 0; i < size; ++i, ++lane) include(lane, values[i]);
+  return {*std::min_element(low, low + kLanes), *std::max_element(high, high + kLanes)};
+}
+
+// The Monte-Carlo keys of tempjax.strategies._perturbed: values [N] float32 in segments
+// (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep) and a threefry2x32 key [2]
+// uint32 -> keys [N] float32, MonteCarloKey() of every value with its segment's lowest finite
+// value and WeightScale() of its largest weight. Feature i is column i % width of row i / width,
+// and its noise is element row * noise_width + column of jax.random.bits(key): the noise is drawn
+// for rows of noise_width >= width. A feature outside every segment (never kept) gets any key.
+ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
+                          ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
+                          ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::U32> key,
+                          int64_t width, int64_t noise_width, float eps,
+                          ffi::ResultBuffer<ffi::F32> keys) {
+  const int64_t count = values.element_count(), segments = sizes.element_count();
+  if (segment.element_count() != count || listed.element_count() != 1 ||
+      key.element_count() != 2 || width < 1 || noise_width < width || count % width != 0)
+    return ffi::Error::InvalidArgument("monte_carlo_keys: values and segment [R * width], sizes "
+                                       "[S], listed [], key [2], noise_width >= width >= 1");
+  const float* value = values.typed_data();
+  const int32_t* id = segment.typed_data();
+  float* out = keys->typed_data();
   const uint32_t k0 = key.typed_data()[0], k1 = key.typed_data()[1];
-  const uint32_t k2 = k0 ^ k1 ^ 0x1BD11BDAu;
-  const uint32_t schedule[3] = {k0, k1, k2};
-  uint32_t* out = bits->typed_data();
-  const int64_t count = bits->element_count();
-  ParallelFor(pool, count, 1 << 16, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      uint32_t x0 = static_cast<uint32_t>(static_cast<uint64_t>(i) >> 32) + k0;
-      uint32_t x1 = static_cast<uint32_t>(i) + k1;
-      static constexpr int kRotations[2][4] = {{13, 15, 26, 6}, {17, 29, 16, 24}};
-      for (int group = 0; group < 5; ++group) {
-        for (int round = 0; round < 4; ++round) {
-          x0 += x1;
-          x1 = RotateLeft(x1, kRotations[group % 2][round]);
-          x1 ^= x0;
-        }
-        x0 += schedule[(group + 1) % 3];
-        x1 += schedule[(group + 2) % 3] + static_cast<uint32_t>(group + 1);
+  const uint32_t schedule[3] = {k0, k1, k0 ^ k1 ^ 0x1BD11BDAu};
+  // The noise element of feature i: its row's noise starts at row * noise_width.
+  auto counter = [&](int64_t i) {
+    return static_cast<uint64_t>(i + i / width * (noise_width - width));
+  };
+  const float infinity = std::numeric_limits<float>::infinity();
+  if (!listed.typed_data()[0]) {
+    std::unique_ptr<float[]> lowest(new float[segments]), highest(new float[segments]);
+    std::unique_ptr<float[]> scale(new float[segments]);
+    std::fill(lowest.get(), lowest.get() + segments, infinity);
+    std::fill(highest.get(), highest.get() + segments, -infinity);
+    for (int64_t i = 0; i < count; ++i)
+      if (id[i] >= 0 && id[i] < segments && std::fabs(value[i]) < infinity) {
+        lowest[id[i]] = std::min(lowest[id[i]], value[i]);
+        highest[id[i]] = std::max(highest[id[i]], value[i]);
       }
-      out[i] = x0 ^ x1;
+    for (int64_t s = 0; s < segments; ++s) scale[s] = WeightScale((highest[s] - lowest[s]) + eps);
+    ParallelFor(pool, count, 1 << 14, [&](int64_t begin, int64_t end) {
+      // Row by row, where the noise counters are consecutive.
+      for (int64_t stop; begin < end; begin = stop) {
+        stop = std::min(end, (begin / width + 1) * width);
+        const auto parameters = [&, begin = begin](int64_t i) {
+          const int32_t s = std::clamp(id[begin + i], 0, static_cast<int32_t>(segments) - 1);
+          return std::pair{lowest[s], scale[s]};
+        };
+        MonteCarloRange(value + begin, stop - begin, eps, schedule, counter(begin), parameters,
+                        out + begin);
+      }
+    });
+    return ffi::Error::Success();
+  }
+  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
+  if (!starts)
+    return ffi::Error::InvalidArgument(
+        "monte_carlo_keys: the sizes add up to more than the values");
+  std::fill(out + starts[segments], out + count, 0.0f);
+  ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; ++s) {
+      const int64_t first = starts[s], size = starts[s + 1] - first;
+      const auto [lowest, highest] = FiniteRange(value + first, size);
+      const auto parameters = [lowest = lowest, scale = WeightScale((highest - lowest) + eps)](
+                                  int64_t) { return std::pair{lowest, scale}; };
+      // A listed segment lies within one row (its ids are row * groups + group).
+      MonteCarloRange(value + first, size, eps, schedule, counter(first), parameters,
+                      out + first);
     }
   });
   return ffi::Error::Success();
@@ -636,16 +820,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_weighted_by_group, WeightedByGroup,
 TEMPJAX_KEEP_HANDLER(tempjax_keep, ffi::U32)
 TEMPJAX_KEEP_HANDLER(tempjax_keep_f32, ffi::F32)
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_roulette_weights, RouletteWeights,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::PRED>>()
-                                  .Attr<float>("eps")
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_sizes, SegmentSizes,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
@@ -653,11 +827,18 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_sizes, SegmentSizes,
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_threefry_bits, ThreefryBits,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_monte_carlo_keys, MonteCarloKeys,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::PRED>>()
                                   .Arg<ffi::Buffer<ffi::U32>>()
-                                  .Ret<ffi::Buffer<ffi::U32>>());
+                                  .Attr<int64_t>("width")
+                                  .Attr<int64_t>("noise_width")
+                                  .Attr<float>("eps")
+                                  .Ret<ffi::Buffer<ffi::F32>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_vote, Vote,
                               ffi::Ffi::Bind()
