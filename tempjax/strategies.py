@@ -76,11 +76,10 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
                 ) -> jax.Array:
     """`n` distinct features of every map drawn without replacement with probability proportional
     to `score - min(score of the map) + eps` (roulette wheel), by Gumbel-top-k: the `n` best of
-    `log(weight) + Gumbel noise`, computed as its exponential, `weight / E` with E = -log(u) for
-    the uniforms u of `jax.random.gumbel` (see `_perturbed`). Deterministic for a `key` (a
-    jax.random key) and the shape of
-    `scores`. Maps with at most `n` features keep them all. -inf scores have weight 0 (drawn only
-    when nothing else is left); +inf scores are drawn first.
+    `log(weight) + Gumbel noise`, ordered by its exponential, `weight / E` with E = -log(u) for
+    the uniforms u of `jax.random.gumbel`. Deterministic for a `key` (a jax.random key) and the
+    shape of `scores`. Maps with at most `n` features keep them all. -inf scores have weight 0
+    (drawn only when nothing else is left); +inf scores are drawn first.
     """
     batch = _Batch.of(scores, groups, num_groups)
     n = _count_parameter("n", n, batch.leading)
@@ -156,8 +155,9 @@ def _perturbed(scores, key, segments: _Segments, eps: float):
     log(weight) + g orders them, with g = -log(E) the noise of `jax.random.gumbel` (the key is the
     exponential of that one, scaled), at a third of the logarithms. scale: per map, the power of
     two that brings its largest weight into [1, 2), so that no key overflows; a weight below
-    2**-126 of the largest counts as 0. On the CPU a C++ kernel computes the same bits (XLA:CPU
-    runs the threefry hash in a loop, far below memory speed)."""
+    about 2**-119 of its map's largest can count as 0 (its key below float32's smallest normal
+    number). On the CPU a C++ kernel computes the same bits (XLA:CPU runs the threefry hash in a
+    loop, far below memory speed)."""
     flat = scores.reshape(-1).astype(jnp.float32)
     # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
     # changes the draw of a feature.
