@@ -1,9 +1,9 @@
 // CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
-// states (sliding average), the histogram vote, the per-map selection of the strategies and
-// their Monte-Carlo keys (jax.random's threefry bits and XLA's logarithm). Called from compiled JAX code through the XLA
-// FFI; each computes what its pure-JAX counterpart computes (tempjax/models/sliding.py,
-// tempjax/heading.py, tempjax/strategies.py), which serves other platforms and machines without
-// a C++ compiler.
+// states (sliding average), the histogram vote, the per-map selection of the strategies and their
+// Monte-Carlo keys (jax.random's threefry bits and XLA's logarithm). Called from compiled JAX code
+// through the XLA FFI; each computes what its pure-JAX counterpart computes
+// (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py), which serves other
+// platforms and machines without a C++ compiler.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -668,7 +668,9 @@ inline float Log(float input) {
 }
 
 // x, or 0 where x is subnormal (XLA:CPU flushes subnormal results).
-inline float Flushed(float x) { return std::fabs(x) < std::numeric_limits<float>::min() ? 0.0f : x; }
+inline float Flushed(float x) {
+  return std::fabs(x) < std::numeric_limits<float>::min() ? 0.0f : x;
+}
 
 // The power of two that brings a map's largest roulette weight into [1, 2) ([2, 4) at the top
 // exponent), so that the keys w / E neither overflow nor underflow.
