@@ -9,7 +9,7 @@ state (`model.kernel.update` with a one-step `Observations`): the robot learns a
 
 `repeat_step` runs one traversal of the whole route as one compiled call; `replay` runs a sequence of
 traversals as one `lax.scan` (a whole deployment, no host round trip inside). Both compare with the
-true shift where the traversals know it (`tempjax.evaluation.navigation` metrics).
+true shift where the traversals know it (`tempjax.navigation` metrics).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from jax import lax
 
 from . import _checks, heading, strategies
 from ._time import bucket, earliest, to_offsets
-from .evaluation import navigation
+from . import navigation
 from .history import Observations
 from .models.base import ModelState, TemporalModel
 

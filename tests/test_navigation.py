@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from tempjax.evaluation import navigation
+from tempjax import navigation
 
 
 def test_counts_ratios_and_deviation_per_case():

@@ -1,5 +1,6 @@
 """Evaluation: how well scores predict the matches that later happened."""
-from . import metrics, navigation
+from .. import navigation
+from . import metrics
 from .metrics import brier_score, log_loss, precision_at_fraction, roc_auc
 from .statistics import Domination, PairedTests, cdf, domination, paired_tests
 from .comparison import PredictiveComparison, PredictiveScores, predict_at, predictive

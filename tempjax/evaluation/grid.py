@@ -24,7 +24,8 @@ from .._progress import progress
 from ..datasets.traversals import Traversals
 from ..history import History
 from ..models import registry
-from . import navigation, statistics
+from .. import navigation
+from . import statistics
 
 DAY = 86400
 

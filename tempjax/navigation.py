@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _checks, heading
+from . import _checks, heading
 
 
 class NavigationMetrics(NamedTuple):
