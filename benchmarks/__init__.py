@@ -1,8 +1,9 @@
 """Benchmarks of the tempjax kernels against plain numpy implementations of the same formulas.
 
-Run them with `python -m benchmarks` or `tempjax bench`. Each module `bench_<name>.py` has
+Run them from the repository root with `python -m benchmarks` (a folder of the repository, not
+installed with the package). Each module `bench_<name>.py` has
 `run(sizes, repeats) -> list[Row]`; the runner prints a table and writes JSON.
 """
 
-# Benchmark modules, by the name `tempjax bench NAME` takes.
+# Benchmark modules, by the name `python -m benchmarks NAME` takes.
 BENCHMARKS = ["counting", "fremen", "persistence", "periodic", "strategies", "heading", "repeat"]

@@ -9,7 +9,7 @@ import importlib
 import sys
 
 # Module names under tempjax.cli, in the order `tempjax --help` lists them.
-COMMANDS = ["demo", "simulate", "predict", "select", "evaluate", "bench"]
+COMMANDS = ["demo", "simulate", "predict", "select", "evaluate"]
 
 
 def build_parser() -> argparse.ArgumentParser:
