@@ -25,7 +25,7 @@ from . import _checks, heading, strategies
 from ._time import bucket, earliest, to_offsets
 from . import navigation
 from .history import Observations
-from .models.base import ModelState, TemporalModel
+from .models.base import Clock, ModelState, TemporalModel
 
 LEARN_FROM = ("vote", "truth")
 
@@ -287,6 +287,7 @@ def _prepare(model, state, strategy, visits, key, settings) -> _Prepared:
         key = jax.random.key(0)
     settings = settings.checked()
     reference = visits.reference() if state.reference is None else state.reference
+    Clock.of(reference)  # a clock no state can hold is refused before any compiled work
     padded_features = bucket(state.num_features)
     # One spare map beyond the route's for the padding features: never visited, never matched.
     num_maps = bucket(visits.num_maps + 1)

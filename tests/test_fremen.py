@@ -303,6 +303,24 @@ def test_door_mse_per_order_matches_fremen(data):
                                   [0.0839, 0.0755, 0.0715, 0.0684, 0.0685, 0.0687])
 
 
+def test_the_extras_take_a_fremen_model_by_type_not_by_name():
+    history = tj.History.from_events(np.arange(10.0)[None] * 3600, np.ones((1, 10)))
+    impostor = tj.models.sum()._replace(name="fremen", params=tj.models.fremen().params)
+    state = tj.fit(impostor, history)
+    for helper in (lambda: tj.models.fremen_components(impostor, state),
+                   lambda: tj.models.fremen_spectrum(impostor, state),
+                   lambda: tj.models.fremen_fit_predict(impostor, history, 0.0),
+                   lambda: tj.models.fremen_order_errors(impostor, history)):
+        with pytest.raises(TypeError, match="FreMEn model .* got 'fremen'"):
+            helper()
+    renamed = tj.models.fremen(order=1)._replace(name="my_fremen")
+    assert isinstance(renamed.kernel, tj.models.FremenKernel)
+    components = tj.models.fremen_components(renamed, tj.fit(renamed, history))
+    assert components.periods.shape == (1, 1)
+    with pytest.raises(TypeError, match="FreMEn model .* got 'int'"):
+        tj.models.fremen_spectrum(3, state)
+
+
 def test_bad_use_of_the_extras_raises():
     history = tj.History.from_events(np.arange(10.0)[None] * 3600, np.ones((1, 10)))
     with pytest.raises(TypeError, match="FreMEn"):

@@ -6,13 +6,14 @@ import pytest
 
 import tempjax as tj
 from helpers import as_events, compiled_functions, random_map_history, random_maps
-from model_registry import MODELS
 
 EPOCH = 1.7e9
-ids = [entry.name for entry in MODELS]
+# Every variant of every registered model (tempjax.models.registry): a model module's
+# register(ModelSpec(...)) puts it under this contract.
+EXAMPLES = tj.models.registry.examples()
 
 
-@pytest.fixture(params=MODELS, ids=ids)
+@pytest.fixture(params=EXAMPLES, ids=[example.name for example in EXAMPLES])
 def entry(request):
     return request.param
 
@@ -32,7 +33,8 @@ def test_predict_shapes(entry):
     assert scalar.shape == (history.num_features,)
     assert batch.shape == (history.num_features, len(times))
     assert batch.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(batch[:, 0]), np.asarray(scalar), atol=entry.atol)
+    np.testing.assert_allclose(np.asarray(batch[:, 0]), np.asarray(scalar),
+                               atol=entry.tolerance)
 
 
 @pytest.mark.parametrize("layout", ["maps", "events"])
@@ -50,7 +52,7 @@ def test_fit_is_the_update_of_the_initial_state(entry, layout):
         assert fitted_array.dtype == updated_array.dtype
     times = query_times(history)
     np.testing.assert_allclose(np.asarray(model.predict(fitted, times)),
-                               np.asarray(model.predict(updated, times)), atol=entry.atol)
+                               np.asarray(model.predict(updated, times)), atol=entry.tolerance)
 
 
 def test_fit_of_a_model_with_checks_checks():
@@ -77,7 +79,7 @@ def test_layouts_agree(entry):
     times = query_times(history)
     by_maps = model.predict(tj.fit(model, history), times)
     by_events = model.predict(tj.fit(model, as_events(history)), times)
-    np.testing.assert_allclose(np.asarray(by_maps), np.asarray(by_events), atol=entry.atol)
+    np.testing.assert_allclose(np.asarray(by_maps), np.asarray(by_events), atol=entry.tolerance)
 
 
 def test_padding_changes_nothing(entry):
@@ -99,7 +101,7 @@ def test_padding_changes_nothing(entry):
     times = query_times(small)
     expected = np.asarray(model.predict(tj.fit(model, small), times))
     actual = np.asarray(model.predict(tj.fit(model, big), times))[: small.num_features]
-    np.testing.assert_allclose(actual, expected, atol=entry.atol)
+    np.testing.assert_allclose(actual, expected, atol=entry.tolerance)
 
 
 @pytest.mark.parametrize("layout", ["maps", "events"])
@@ -121,8 +123,9 @@ def test_incremental_equals_batch(entry, layout):
                             history.feature_map)
         chunks = model.update(chunks, window)
     np.testing.assert_allclose(np.asarray(model.predict(one_at_a_time, times)), batch,
-                               atol=entry.atol)
-    np.testing.assert_allclose(np.asarray(model.predict(chunks, times)), batch, atol=entry.atol)
+                               atol=entry.tolerance)
+    np.testing.assert_allclose(np.asarray(model.predict(chunks, times)), batch,
+                               atol=entry.tolerance)
 
 
 def test_updates_from_histories_with_other_origins_combine(entry):
@@ -137,7 +140,8 @@ def test_updates_from_histories_with_other_origins_combine(entry):
         visit = tj.History.from_maps(visit_times[:, step:step + 1], states[:, step:step + 1],
                                      feature_map, visit_mask[:, step:step + 1])
         state = model.update(state, visit)
-    np.testing.assert_allclose(np.asarray(model.predict(state, times)), batch, atol=entry.atol)
+    np.testing.assert_allclose(np.asarray(model.predict(state, times)), batch,
+                               atol=entry.tolerance)
 
 
 def test_epoch_shift_changes_nothing(entry):
@@ -148,7 +152,7 @@ def test_epoch_shift_changes_nothing(entry):
     times = query_times(plain)
     expected = np.asarray(model.predict(tj.fit(model, plain), times))
     actual = np.asarray(model.predict(tj.fit(model, shifted), times + EPOCH))
-    np.testing.assert_allclose(actual, expected, atol=entry.atol)
+    np.testing.assert_allclose(actual, expected, atol=entry.tolerance)
 
 
 def test_kernels_are_jittable_and_compile_once_per_bucket(entry):
@@ -171,11 +175,62 @@ def test_kernels_are_jittable_and_compile_once_per_bucket(entry):
     scores = fit_and_predict(state.stats, obs, jnp.asarray(times - first.origin, jnp.float32))
     expected = model.predict(tj.fit(model, first), times)
     np.testing.assert_allclose(np.asarray(scores)[: first.num_features], np.asarray(expected),
-                               atol=entry.atol)
+                               atol=entry.tolerance)
+
+
+def test_a_function_compiled_over_a_state_serves_every_clock(entry):
+    """The clock is array data of the state: states on other clocks (same shapes) reuse the code
+    compiled over a state, and fitting and predicting them compiles nothing new."""
+    model = entry.build()
+
+    @jax.jit
+    def scores_and_clock(state, offsets):
+        return model.kernel.predict(state.stats, offsets), state.clock
+
+    offsets = jnp.linspace(0.0, 16 * 86400.0, 4, dtype=jnp.float32)
+    histories = [random_map_history(11, origin=origin) for origin in (1.5e9 + 0.5, 1.7e9 + 0.5)]
+    first = tj.fit(model, histories[0])
+    scores_and_clock(first, offsets)
+    model.predict(first, first.reference + np.asarray(offsets, np.float64))
+    with compiled_functions() as compiled:
+        second = tj.fit(model, histories[1])
+        scores, clock = scores_and_clock(second, offsets)
+        expected = model.predict(second, second.reference + np.asarray(offsets, np.float64))
+    assert compiled == []
+    assert [first.reference, second.reference] == [history.origin for history in histories]
+    assert second.reference - first.reference == 200_000_000
+    # The clock comes out of compiled code exact, as it went in.
+    assert tj.ModelState(second.stats, clock, second.num_features).reference == second.reference
+    np.testing.assert_allclose(np.asarray(scores)[: second.num_features], np.asarray(expected),
+                               atol=entry.tolerance)
+
+
+def test_the_clock_is_exact_array_data_and_refuses_what_it_cannot_hold():
+    stats = tj.models.sum().init(3).stats
+    identity = jax.jit(lambda state: state)
+    for seconds in (0, -5, 1_700_000_000, 2**40 + 1, 2**62 - 1, -(2**62)):
+        state = tj.ModelState(stats, seconds, 3)
+        assert state.reference == seconds
+        assert [np.asarray(word).dtype for word in state.clock] == [np.int32, np.int32, bool]
+        assert identity(state).reference == seconds  # through compiled code, exact
+    assert tj.ModelState(stats, None, 3).reference is None
+    assert identity(tj.ModelState(stats, None, 3)).reference is None
+    for seconds in (2**62, -(2**62) - 1, 2**70):
+        with pytest.raises(ValueError, match="reference"):
+            tj.ModelState(stats, seconds, 3)
+    with pytest.raises(ValueError, match="reference"):
+        tj.ModelState(stats, 1.5, 3)
+    far = tj.History(np.array([[1, -1]], np.int8), np.array([[0.0, 60.0]], np.float32),
+                     np.ones((1, 2), bool), 2**62)
+    for model in (tj.models.sum(), tj.models.persistence()):
+        with pytest.raises(ValueError, match="reference"):
+            tj.fit(model, far)
+    with pytest.raises(TypeError, match="array data"):
+        jax.jit(lambda state: state.reference)(tj.ModelState(stats, 7, 3))
 
 
 def test_bad_parameters_raise(entry):
-    for params in entry.bad_params:
+    for params in entry.invalid:
         with pytest.raises(ValueError):
             entry.build(**params)
 

@@ -9,7 +9,6 @@ import pytest
 
 import tempjax as tj
 from helpers import random_map_history
-from model_registry import MODELS
 from tempjax.cli import main
 from tempjax.models import registry
 
@@ -36,9 +35,10 @@ def run(*argv):
 
 
 def test_every_contract_model_is_buildable_by_name():
-    for entry in MODELS:
-        name = entry.build().name
-        assert name in registry.names(), f"register {name!r} in tempjax/models/registry.py"
+    for example in registry.examples():
+        name = example.build().name
+        assert name in registry.names(), f"the model of example {example.name!r} is {name!r}"
+        assert name == example.spec.name
         assert registry.build(name).name == name
 
 
@@ -93,6 +93,10 @@ def test_csv_from_a_bearnav_file_and_other_models(saved, tmp_path):
      "--tau is not a parameter of model 'fremen'"),
     (["--order", "x", "--at", "0"], "--order 'x': expected a number"),
     (["--order", "-2", "--at", "0"], "order must be >= 0"),
+    (["--model", "periodic", "--shared", "maybe", "--at", "0"],
+     "--shared 'maybe': expected true or false"),
+    (["--periods", "86400,day", "--at", "0"],
+     "--periods '86400,day': expected comma-separated numbers or 'none'"),
     (["--at", "yesterday"], "neither unix seconds nor an ISO 8601 date"),
     (["--at", "0", "--out", "scores.json"], "must end in .npz or .csv"),
 ])

@@ -34,33 +34,42 @@ def register(commands) -> None:
 
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
-    """--model and one option per model parameter (shared by the commands that build a model)."""
+    """--model and the options every registered model declares (shared by the commands that
+    build a model); an option several models declare appears once."""
     from ..models import registry
 
     parser.add_argument("--model", default="fremen", choices=registry.names(),
                         help="temporal model (default: fremen)")
     options = parser.add_argument_group(
-        "model parameters", "each applies to the models named; values are numbers, "
-                            "comma-separated lists, or 'none'")
-    for name, users in _parameter_users(registry).items():
-        defaults = ", ".join(f"{model}: {default!r}" for model, default in users)
-        options.add_argument(f"--{name.replace('_', '-')}", dest=_PREFIX + name,
-                             default=argparse.SUPPRESS, metavar="VALUE",
-                             help=f"default {defaults}")
+        "model parameters", "each applies to the models named; 'none' where a model takes it")
+    for name, users in _option_users(registry).items():
+        described = "; ".join(f"{spec.name}: {option.help} (default "
+                              f"{registry.parameters(spec.name)[name]!r})"
+                              for spec, option in users)
+        options.add_argument(_flag(name), dest=_PREFIX + name, default=argparse.SUPPRESS,
+                             metavar="VALUE", help=described.replace("%", "%%"))
 
 
 def model_from_args(args):
-    """The model that `add_model_arguments`' options describe."""
+    """The model that `add_model_arguments`' options describe, each value read as the chosen
+    model declares."""
     from ..models import registry
 
-    params = {key[len(_PREFIX):]: _value(key[len(_PREFIX):], text)
-              for key, text in vars(args).items() if key.startswith(_PREFIX)}
-    accepted = registry.parameters(args.model)
-    for name in params:
-        if name not in accepted:
-            options = ", ".join("--" + p.replace("_", "-") for p in accepted) or "none"
-            raise ValueError(f"--{name.replace('_', '-')} is not a parameter of model "
-                             f"{args.model!r} (its parameters: {options})")
+    spec = registry.spec(args.model)
+    declared = {option.name: option for option in spec.options}
+    params = {}
+    for key, text in vars(args).items():
+        if not key.startswith(_PREFIX):
+            continue
+        name = key[len(_PREFIX):]
+        if name not in declared:
+            accepted = ", ".join(_flag(option) for option in declared) or "none"
+            raise ValueError(f"{_flag(name)} is not a parameter of model {args.model!r} "
+                             f"(its parameters: {accepted})")
+        try:
+            params[name] = declared[name].parse(text)
+        except ValueError as error:
+            raise ValueError(f"{_flag(name)} {text!r}: {error}") from None
     return registry.build(args.model, **params)
 
 
@@ -81,25 +90,17 @@ def run(args) -> int:
     return 0
 
 
-def _parameter_users(registry) -> dict:
+def _option_users(registry) -> dict:
+    """{option name: [(spec, option), ...]} over every registered model."""
     users: dict[str, list] = {}
-    for model in registry.names():
-        for name, default in registry.parameters(model).items():
-            users.setdefault(name, []).append((model, default))
+    for spec in registry.specs():
+        for option in spec.options:
+            users.setdefault(option.name, []).append((spec, option))
     return users
 
 
-def _value(name: str, text: str):
-    """A number, a tuple of numbers (comma-separated) or None ('none')."""
-    if text.strip().lower() == "none":
-        return None
-    parts = [part.strip() for part in text.split(",")]
-    try:
-        values = [int(part) if part.lstrip("+-").isdigit() else float(part) for part in parts]
-    except ValueError:
-        raise ValueError(f"--{name.replace('_', '-')} {text!r}: expected a number, "
-                         "comma-separated numbers or 'none'") from None
-    return values[0] if len(values) == 1 and "," not in text else tuple(values)
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
 def read_history_file(path: Path):

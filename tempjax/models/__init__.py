@@ -1,15 +1,14 @@
-"""Temporal models: optax-style NamedTuples of pure functions `init`, `update`, `predict`."""
-from .base import Kernel, ModelState, TemporalModel, fit, make_model
-from .counting import static, sum, weighted_sum
-from .fremen import (FremenComponents, OrderErrors, fremen, fremen_components, fremen_fit_predict,
-                     fremen_order_errors, fremen_spectrum)
-from .histogram import time_histogram
-from .periodic import periodic
-from .persistence import persistence
-from .sliding import sliding_average
-from . import registry  # noqa: E402 - after the models it names
+"""Temporal models: optax-style NamedTuples of pure functions `init`, `update`, `predict`.
 
-__all__ = ["Kernel", "ModelState", "TemporalModel", "fit", "make_model", "static", "sum",
-           "weighted_sum", "sliding_average", "persistence", "fremen", "fremen_components",
-           "fremen_spectrum", "fremen_fit_predict", "fremen_order_errors", "FremenComponents",
-           "OrderErrors", "periodic", "time_histogram"]
+Every model module of this package declares itself (`registry.register(ModelSpec(...))`) and lists
+its public names in `__all__`; the registry finds the modules, and their names are exported here
+(`tj.models.fremen`, `tj.models.fremen_components`, ...).
+"""
+from . import registry
+from .base import Clock, Kernel, ModelState, TemporalModel, fit, make_model
+
+_MODEL_EXPORTS = registry.exports()
+globals().update(_MODEL_EXPORTS)
+
+__all__ = ["Clock", "Kernel", "ModelState", "TemporalModel", "fit", "make_model", "registry",
+           *_MODEL_EXPORTS]

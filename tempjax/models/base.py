@@ -1,10 +1,11 @@
 """The one mechanism behind every temporal model.
 
-A model is written as a `Kernel`: pure, jit-able functions on arrays whose times are float32 offsets
-from the state's exact integer `reference`. `make_model` wraps a kernel into the public
-`TemporalModel(init, update, predict)`: host-side validation, clocks, padding to shape buckets, and one
-compiled call per operation. Every model shares that wrapper, so padding, epoch clocks and the two
-layouts behave the same for all of them.
+A model is written as a `Kernel`: pure, jit-able functions on arrays whose times are float32
+offsets from the state's exact integer `reference` (array data of the state: a `Clock`).
+`make_model` wraps a kernel into the public `TemporalModel(init, update, predict)`: host-side
+validation, clocks, padding to shape buckets, and one compiled call per operation. Every model
+shares that wrapper, so padding, epoch clocks and the two layouts behave the same for all of
+them.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks
-from .._time import bucket, to_offsets
+from .._time import as_origin, bucket, to_offsets
 from ..history import History, Observations
 
 
@@ -35,25 +36,85 @@ class Kernel(NamedTuple):
     predict: Callable[[Any, jax.Array], jax.Array]
 
 
+# A clock is exact integer seconds high * 2**31 + low, 0 <= low < 2**31, as two int32 words: device
+# code holds it without jax_enable_x64, and both words are array data, so one compiled function
+# serves every clock.
+_WORD = 1 << 31
+CLOCK_RANGE = (-(1 << 62), (1 << 62) - 1)  # the representable references, in seconds
+
+
+class Clock(NamedTuple):
+    """The exact integer seconds that a state's times are offsets from, as array data.
+
+    high, low: int32 [] words, seconds = high * 2**31 + low with 0 <= low < 2**31.
+    known: bool [], False until the first history (or `init`'s options) sets the clock.
+    """
+
+    high: Any
+    low: Any
+    known: Any
+
+    @classmethod
+    def of(cls, reference) -> "Clock":
+        """The clock of `reference` (integer seconds, or None for a clock not set yet); a
+        reference outside CLOCK_RANGE is a ValueError, never wrapped."""
+        if reference is None:
+            return cls(np.int32(0), np.int32(0), np.bool_(False))
+        if isinstance(reference, Clock):
+            return reference
+        seconds = as_origin("reference", reference)
+        if not CLOCK_RANGE[0] <= seconds <= CLOCK_RANGE[1]:
+            raise ValueError(f"reference = {seconds!r} s is outside the range a state's clock "
+                             f"holds exactly, [-2**62, 2**62 - 1] s")
+        high, low = divmod(seconds, _WORD)
+        return cls(np.int32(high), np.int32(low), np.bool_(True))
+
+    def seconds(self) -> int | None:
+        """The reference as a Python int (None while not set); on the host only."""
+        if any(isinstance(word, jax.core.Tracer) for word in self):
+            raise TypeError("a state's reference is array data: inside compiled code, work with "
+                            "offsets from it (model.kernel); read state.reference on the host")
+        if not bool(np.asarray(self.known)):
+            return None
+        return int(np.asarray(self.high)) * _WORD + int(np.asarray(self.low))
+
+
 @jax.tree_util.register_pytree_node_class
 class ModelState:
-    """Statistics of a model (a pytree of [F_padded, ...] arrays) plus, as static data, the exact
-    integer `reference` (seconds) that their times are relative to, and the real `num_features`."""
+    """Statistics of a model (a pytree of [F_padded, ...] arrays), the `clock` (a `Clock`, array
+    data like the statistics) that their times are relative to, and, as static data, the real
+    `num_features`.
 
-    def __init__(self, stats, reference: int | None, num_features: int):
+    `reference` is the clock as exact integer seconds (None until a history sets it). Both are
+    leaves, so a function compiled over a state serves states on every clock.
+    """
+
+    def __init__(self, stats, reference, num_features: int):
         self.stats = stats
-        self.reference = reference
+        self.clock = Clock.of(reference)
         self.num_features = num_features
 
+    @property
+    def reference(self) -> int | None:
+        return self.clock.seconds()
+
     def tree_flatten(self):
-        return (self.stats,), (self.reference, self.num_features)
+        return (self.stats, self.clock), (self.num_features,)
 
     @classmethod
     def tree_unflatten(cls, aux, children):
-        return cls(children[0], *aux)
+        # Children may be tracers or placeholders: bypass the clock's host-side checks.
+        state = object.__new__(cls)
+        state.stats, state.clock = children
+        (state.num_features,) = aux
+        return state
 
     def __repr__(self) -> str:
-        return (f"ModelState(num_features={self.num_features}, reference={self.reference}, "
+        try:
+            reference = self.reference
+        except TypeError:  # traced
+            reference = "<traced>"
+        return (f"ModelState(num_features={self.num_features}, reference={reference}, "
                 f"stats={jax.tree_util.tree_map(lambda a: a.shape, self.stats)})")
 
 
@@ -106,7 +167,8 @@ def make_model(name: str, params: dict, kernel: Kernel,
     def init(num_features, **options) -> ModelState:
         num_features = _checks.count("num_features", num_features)
         reference, arrays = initial(num_features, **options)
-        return ModelState(init_compiled(bucket(num_features), **arrays), reference, num_features)
+        clock = Clock.of(reference)
+        return ModelState(init_compiled(bucket(num_features), **arrays), clock, num_features)
 
     def update(state: ModelState, history: History) -> ModelState:
         _check_state(state)
@@ -115,9 +177,12 @@ def make_model(name: str, params: dict, kernel: Kernel,
                            "state.num_features", state.num_features)
         if check is not None:
             check(state, history)
-        reference = history.origin if state.reference is None else state.reference
+        reference = state.reference
+        if reference is None:  # the first history sets the clock
+            reference = history.origin
+        clock = Clock.of(reference)
         obs = device_observations(history, bucket(state.num_features), reference)
-        return ModelState(update_compiled(state.stats, obs), reference, state.num_features)
+        return ModelState(update_compiled(state.stats, obs), clock, state.num_features)
 
     def predict(state: ModelState, times) -> jax.Array:
         _check_state(state)
@@ -132,8 +197,9 @@ def make_model(name: str, params: dict, kernel: Kernel,
         padded = bucket(history.num_features)
         reference, arrays = initial(history.num_features)
         reference = history.origin if reference is None else reference
+        clock = Clock.of(reference)  # an unrepresentable clock is refused before any device work
         obs = device_observations(history, padded, reference)
-        return ModelState(fit_compiled(padded, arrays, obs), reference, history.num_features)
+        return ModelState(fit_compiled(padded, arrays, obs), clock, history.num_features)
 
     return TemporalModel(init, update, predict, name, dict(params), kernel, fit)
 

@@ -10,6 +10,9 @@ from jax import lax
 from .. import _checks
 from ..history import Observations
 from .base import Kernel, TemporalModel, make_model
+from .registry import ModelSpec, Option, number, register
+
+__all__ = ["static", "sum", "weighted_sum"]
 
 
 class Counts(NamedTuple):
@@ -85,3 +88,11 @@ def sum() -> TemporalModel:  # noqa: A001 - the model's name in the literature
     """Score = sum of the states = n+ - n-."""
     return _counting_model(
         "sum", {}, lambda c: (c.matched - c.mismatched).astype(jnp.float32))
+
+
+register(ModelSpec("static", static))
+register(ModelSpec("sum", sum))
+register(ModelSpec(
+    "weighted_sum", weighted_sum,
+    options=(Option("w", number, "weight of an incorrect match (score n+ - w n-)"),),
+    examples={"weighted_sum": {"w": 2.0}}, invalid=({"w": -1.0}, {"w": float("nan")})))

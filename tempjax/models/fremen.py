@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,9 +34,13 @@ from .. import _checks
 from .._phase import PeriodTable, period_table, reduced_angle, take, unit_phasor
 from .._time import bucket
 from ..history import History, Observations
-from .base import (Kernel, ModelState, TemporalModel, _slice_scores,
+from .base import (ModelState, TemporalModel, _slice_scores,
                    device_observations, make_model, prediction_offsets)
 from .counting import tally
+from .registry import ModelSpec, Option, integer, numbers, or_none, register
+
+__all__ = ["fremen", "fremen_components", "fremen_spectrum", "fremen_fit_predict",
+           "fremen_order_errors", "FremenComponents", "FremenKernel", "OrderErrors"]
 
 SHORTEST_DEFAULT_PERIOD = 7200
 # Times per block of the spectral sums, tile rows per batch, features per map tile, features per
@@ -91,6 +95,17 @@ class OrderErrors(NamedTuple):
 
     errors: np.ndarray
     best_order: np.ndarray
+
+
+class FremenKernel(NamedTuple):
+    """The kernel of a FreMEn model: a `Kernel`'s init, update and predict, and the engine (the
+    compiled functions of its configuration) that the FreMEn helpers need. The helpers recognise
+    a FreMEn model by this type."""
+
+    init: Callable
+    update: Callable
+    predict: Callable
+    engine: "_Engine"
 
 
 class _Fitted(NamedTuple):
@@ -206,7 +221,7 @@ class _Engine:
         self.periods = periods
         self.clip = clip
         self.table = period_table(np.asarray(periods))
-        self.kernel = Kernel(self.init, self.update, self.predict)
+        self.kernel = FremenKernel(self.init, self.update, self.predict, self)
         self.components_compiled = jax.jit(self.components)
         self.spectrum_compiled = jax.jit(self.spectrum)
         self.fit_compiled = jax.jit(self.fit)
@@ -333,11 +348,11 @@ def _engine(order: int, periods: tuple, clip) -> _Engine:
 
 
 def _model_engine(model) -> _Engine:
-    if not isinstance(model, TemporalModel) or model.name != "fremen":
+    if not (isinstance(model, TemporalModel) and isinstance(model.kernel, FremenKernel)):
+        what = model.name if isinstance(model, TemporalModel) else type(model).__name__
         raise TypeError(f"model must be a tempjax FreMEn model (tj.models.fremen(...)), got "
-                        f"{getattr(model, 'name', type(model).__name__)!r}")
-    params = model.params
-    return _engine(params["order"], params["periods"], params["clip"])
+                        f"{what!r}")
+    return model.kernel.engine
 
 
 # -- array stages ------------------------------------------------------------------------------
@@ -665,3 +680,20 @@ def _best_order(errors: np.ndarray) -> np.ndarray:
         best = np.where(better, order, best)
         lowest = np.where(better, errors[:, order], lowest)
     return best
+
+
+register(ModelSpec(
+    "fremen", fremen,
+    options=(Option("order", integer, "number of periodic components kept"),
+             Option("max_period", integer, "seconds; candidate periods max_period // k"),
+             Option("periods", or_none(numbers), "explicit candidate periods in seconds"),
+             Option("clip", or_none(numbers), "low,high bounds of the probability")),
+    examples={"fremen": {"order": 2}},
+    invalid=({"order": -1}, {"periods": [86400.0, 0.0]}, {"periods": [86400.0, -3600.0]},
+             {"periods": [3600.0, float("nan")]}, {"periods": [3600.0, 3600.0]},
+             {"periods": []}, {"max_period": 3600}, {"order": 85}, {"clip": (0.9, 0.1)},
+             {"clip": (-0.1, 0.9)}, {"clip": (0.1, 1.5)}, {"clip": (0.1, float("nan"))}),
+    # The contract's histories have fractional times up to 14 days from their origins, where
+    # float32 offsets are 0.06 s apart; through a 2-hour period that moves a prediction by ~2e-5
+    # when visits are rebased onto another origin. Integer-second times are exact (test_fremen.py).
+    tolerance=5e-5))

@@ -16,6 +16,9 @@ import jax.numpy as jnp
 from .. import _checks
 from ..history import Observations
 from .base import Kernel, TemporalModel, make_model
+from .registry import ModelSpec, Option, number, register
+
+__all__ = ["time_histogram"]
 
 
 class HistogramStats(NamedTuple):
@@ -60,3 +63,11 @@ def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> Tempor
 
     return make_model("time_histogram", {"period": period, "bin_width": bin_width},
                       Kernel(init, update, predict))
+
+
+register(ModelSpec(
+    "time_histogram", time_histogram,
+    options=(Option("period", number, "seconds of the period the bins divide (a week)"),
+             Option("bin_width", number, "seconds per bin (period must be a multiple)")),
+    examples={"time_histogram": {"bin_width": 3600.0}},
+    invalid=({"period": 0.0}, {"bin_width": -1.0}, {"bin_width": 7000.0})))

@@ -49,6 +49,9 @@ from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
 from .fremen import stats_coefficients as fremen_coefficients
 from .fremen import default_periods, fremen
+from .registry import ModelSpec, Option, flag, integer, number, register
+
+__all__ = ["periodic"]
 
 INITIAL_CAPACITY = 128
 _REFINE = 17  # points of the spectral refinement around each starting period
@@ -168,7 +171,7 @@ def _with_capacity(state, history):
     extra = ((0, 0), (0, bucket(needed) - capacity))
     return ModelState(stats._replace(times=jnp.pad(stats.times, extra),
                                      hits=jnp.pad(stats.hits, extra)),
-                      state.reference, state.num_features)
+                      state.clock, state.num_features)
 
 
 def _merge(stats: PeriodicStats, obs: Observations):
@@ -448,3 +451,22 @@ def _mix(value):
     value = value ^ (value >> 13)
     value = value * np.uint32(0xC2B2AE35)
     return value ^ (value >> 16)
+
+
+register(ModelSpec(
+    "periodic", periodic,
+    options=(Option("order", integer, "number of frequencies"),
+             Option("shared", flag, "true: one set of frequencies per local map"),
+             Option("l2", number, "weight of the squared coefficients"),
+             Option("steps", integer, "most Adam steps"),
+             Option("learning_rate", number, "initial Adam step"),
+             Option("tolerance", number, "relative decrease that stops Adam early"),
+             Option("check_every", integer, "steps between the early-stop checks"),
+             Option("newton_steps", integer, "Newton iterations on the coefficients"),
+             Option("max_period", integer, "seconds; starting periods max_period // k")),
+    examples={"periodic": {"order": 2}, "periodic_shared": {"order": 2, "shared": True}},
+    invalid=({"order": 0}, {"order": -1}, {"l2": -1.0}, {"learning_rate": 0.0},
+             {"max_period": 3600}, {"order": 85}, {"check_every": 0}, {"tolerance": -1.0},
+             {"steps": -3}),
+    # As FreMEn's (fremen.py): float32 offsets of fractional times through short periods.
+    tolerance=5e-5))

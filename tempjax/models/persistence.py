@@ -38,6 +38,9 @@ from .._special import log1mexp, log_e1
 from .._time import earliest, to_absolute, to_offsets
 from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
+from .registry import ModelSpec, Option, number_or_numbers, register
+
+__all__ = ["persistence"]
 
 
 _SHORT = 0.2  # intervals below this fraction of the elapsed time (and of 1 / lambda_l) are short
@@ -300,3 +303,16 @@ def _parameter(name: str, value, valid) -> np.ndarray:
 def _pad(values: np.ndarray, size: int, fill) -> np.ndarray:
     """float32 [size]; padded features get a valid parameter so that they stay finite."""
     return np.concatenate([values, np.full(size - len(values), fill)]).astype(np.float32)
+
+
+register(ModelSpec(
+    "persistence", persistence,
+    options=(Option("lambda_l", number_or_numbers,
+                    "lower rate (1/s) of the survival prior; one per feature, comma-separated"),
+             Option("lambda_u", number_or_numbers, "upper rate (1/s) of the survival prior"),
+             Option("P_M", number_or_numbers, "probability of missing an existing feature"),
+             Option("P_F", number_or_numbers, "probability of detecting a gone feature")),
+    examples={"persistence": {"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2, "P_F": 0.05}},
+    invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"P_M": [0.1, 2.0]}, {"lambda_l": 1e-3},
+             {"lambda_l": 0.0}, {"lambda_u": -1.0}, {"lambda_l": float("nan")},
+             {"lambda_l": [1e-7, 1e-6], "lambda_u": [1e-4]})))

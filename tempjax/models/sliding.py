@@ -12,6 +12,9 @@ from jax import lax
 from .. import _checks, _native
 from ..history import Observations
 from .base import Kernel, TemporalModel, make_model
+from .registry import ModelSpec, Option, number, register
+
+__all__ = ["sliding_average"]
 
 
 class SlidingStats(NamedTuple):
@@ -138,3 +141,10 @@ def _in_blocks(function, *arrays):
 
 
 _BLOCK_VALUES = 1 << 18  # per block: 1 MB of float32 weights (2048 features at 128 steps)
+
+
+register(ModelSpec(
+    "sliding_average", sliding_average,
+    options=(Option("tau", number, "time constant in seconds"),),
+    examples={"sliding_average": {"tau": 43200.0}},
+    invalid=({"tau": 0.0}, {"tau": -5.0}, {"tau": float("inf")})))
