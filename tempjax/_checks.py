@@ -130,3 +130,74 @@ def count(name: str, value) -> int:
     if value < 0:
         raise ValueError(f"{name} must be >= 0, got {value}")
     return value
+
+
+# -- arrays that may be traced (inside compiled code only shapes can be checked) -----------------
+
+def is_concrete(*values) -> bool:
+    """Whether none of `values` is traced (a jax tracer: inside jit, vmap, grad...), so that
+    their contents can be checked on the host."""
+    import jax
+
+    return not any(isinstance(value, jax.core.Tracer) for value in values)
+
+
+def features_last(name: str, value, what: str = "features"):
+    """`value` with at least one dimension (`what` last): a numpy array of numbers where
+    concrete (checked as `as_numeric`), else the traced array."""
+    if is_concrete(value):
+        array = as_numeric(name, value)
+    else:
+        array = value
+    if array.ndim == 0:
+        raise ValueError(f"{name} must have at least 1 dimension ({what} last), got a scalar")
+    return array
+
+
+def check_not_nan(name: str, array: np.ndarray, hint: str = "") -> None:
+    """Raise naming the first NaN entry of a concrete `array` (any other value is allowed)."""
+    if not np.issubdtype(array.dtype, np.floating):
+        return
+    nan = np.isnan(array)
+    if nan.any():
+        flat = int(np.flatnonzero(nan)[0])
+        index = ", ".join(str(i) for i in np.unravel_index(flat, array.shape))
+        raise ValueError(f"{name}[{index}] is NaN{hint}")
+
+
+def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
+              traced_count: int | None = None):
+    """(groups, count): the local map of every entry of values of `shape` (features last), as
+    int32 ids in [0, count), for concrete and traced `groups` alike; (None, 1) without groups.
+
+    groups: [F], or also of `shape` where `batched` (one layout per row); `of` names the values
+    in the messages. num_groups: the number of maps; concrete groups default to their largest
+    id + 1 and are checked against it (numpy int32 returned). Traced groups can only be checked
+    for their shape; without num_groups they have `traced_count` maps, or where that is None
+    num_groups is required."""
+    if num_groups is not None:
+        num_groups = count("num_groups", num_groups)
+    if groups is None:
+        if num_groups not in (None, 1):
+            raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
+        return None, 1
+    shape = tuple(shape)
+    allowed = [shape[-1:]] + ([shape] if batched and len(shape) > 1 else [])
+    concrete = is_concrete(groups)
+    array = as_numeric("groups", groups) if concrete else groups
+    if tuple(array.shape) not in allowed:
+        expected = " or ".join(str(item) for item in allowed)
+        raise ValueError(f"groups must have shape {expected} (the {of}), got "
+                         f"{tuple(array.shape)}")
+    if not concrete:
+        import jax.numpy as jnp
+
+        if num_groups is None:
+            if traced_count is None:
+                raise ValueError("inside compiled code give num_groups with groups")
+            num_groups = traced_count
+        return array.astype(jnp.int32), max(num_groups, 1)
+    if num_groups is None:
+        num_groups = int(array.max()) + 1 if array.size else 1
+    checked = as_indices("groups", array.reshape(-1), max(num_groups, 1))
+    return checked.reshape(array.shape), max(num_groups, 1)

@@ -214,50 +214,30 @@ def match_states(mask, correct) -> jax.Array:
 
 # -- validation ---------------------------------------------------------------------------------
 
-def _concrete(value) -> bool:
-    return not isinstance(value, jax.core.Tracer)
+_concrete = _checks.is_concrete
 
 
 def checked_matches(dx, mask):
-    """(dx float32, mask bool) checked on the host where concrete (then numpy arrays)."""
-    if _concrete(dx):
-        dx = _checks.as_numeric("dx", dx)
-        if dx.ndim == 0:
-            raise ValueError("dx must have at least 1 dimension (matches last), got a scalar")
-        if mask is None:
-            mask = np.ones(dx.shape, bool)
-        elif _concrete(mask):
-            mask = _checks.as_mask("mask", mask, dx.shape)
-        if _concrete(mask):
-            _checks.check_finite("dx", dx, where=mask)
-            return np.asarray(dx, np.float32), np.asarray(mask, bool)
-        return jnp.asarray(dx, jnp.float32), mask.astype(bool)
+    """(dx float32, mask bool) checked on the host where concrete (then numpy arrays), for their
+    shapes where traced."""
+    dx = _checks.features_last("dx", dx, "matches")
     if mask is None:
-        mask = jnp.ones(dx.shape, bool)
-    if tuple(mask.shape) != tuple(dx.shape):
+        mask = np.ones(dx.shape, bool) if _concrete(dx) else jnp.ones(dx.shape, bool)
+    elif _concrete(mask):
+        mask = _checks.as_mask("mask", mask, tuple(dx.shape))
+    elif tuple(mask.shape) != tuple(dx.shape):
         raise ValueError(f"mask must have shape {tuple(dx.shape)}, got {tuple(mask.shape)}")
-    return dx.astype(jnp.float32), mask.astype(bool)
+    if _concrete(dx, mask):
+        _checks.check_finite("dx", dx, where=mask)
+        return np.asarray(dx, np.float32), np.asarray(mask, bool)
+    return jnp.asarray(dx, jnp.float32), jnp.asarray(mask).astype(bool)
 
 
 def map_rows(shape, groups, num_groups) -> Rows:
-    if groups is None:
-        if num_groups is not None:
-            raise ValueError("num_groups needs groups")
-        return Rows()
-    if num_groups is not None:
-        num_groups = _checks.count("num_groups", num_groups)
-    if _concrete(groups):
-        groups = _checks.as_numeric("groups", groups, ndim=1)
-        _checks.check_same("len(groups)", len(groups), "dx.shape[-1]", shape[-1])
-        if num_groups is None:
-            num_groups = int(groups.max()) + 1 if groups.size else 1
-        groups = _checks.as_indices("groups", groups, max(num_groups, 1))
-    else:
-        if groups.ndim != 1 or groups.shape[0] != shape[-1]:
-            raise ValueError(f"groups must have shape ({shape[-1]},), got {tuple(groups.shape)}")
-        if num_groups is None:
-            raise ValueError("inside compiled code give num_groups with groups")
-    return Rows(jnp.asarray(groups, jnp.int32), max(num_groups, 1))
+    """The maps of matches of `shape`: one per row without groups, else groups [F] of
+    num_groups maps (default: the largest id + 1; required inside compiled code)."""
+    groups, count = _checks.group_ids(groups, shape, num_groups, batched=False, of="matches")
+    return Rows() if groups is None else Rows(jnp.asarray(groups, jnp.int32), count)
 
 
 def _expected(expected, rows: Rows, shape):

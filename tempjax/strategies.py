@@ -9,8 +9,10 @@ keys and every map's threshold key is fixed digit by digit from the top, with on
 (a scatter-add over all features) per digit, until every map needs all or none of the keys that
 share the digits found so far. That is O(F) per digit with no padding to the largest map; ties at a
 map's threshold are then broken by the index with the same select on index keys, only when some
-map needs it. On the CPU a C++ kernel (`tempjax._native`) makes the same selection one map at a
-time, in cache, and gives the same masks.
+map needs it. On the CPU C++ kernels (`tempjax._native`) make the same selection one map at a
+time, in cache, and give the same masks; the Monte-Carlo draw there uses the kernels' own random
+numbers (the same distribution; the same key gives the same draw on the same platform and
+kernels). Which kernels run is decided once per call (`_dispatch`).
 
 On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
 [0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import numbers
 from functools import partial
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -76,10 +78,12 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
                 ) -> jax.Array:
     """`n` distinct features of every map drawn without replacement with probability proportional
     to `score - min(score of the map) + eps` (roulette wheel), by Gumbel-top-k: the `n` best of
-    `log(weight) + Gumbel noise`, ordered by its exponential, `weight / E` with E = -log(u) for
-    the uniforms u of `jax.random.gumbel`. Deterministic for a `key` (a jax.random key) and the
-    shape of `scores`. Maps with at most `n` features keep them all. -inf scores have weight 0
-    (drawn only when nothing else is left); +inf scores are drawn first.
+    `log(weight) + Gumbel noise`, ordered by its exponential, `weight / E` with E ~ Exp(1)
+    (the exponential race). E = -log(u) for uniforms u drawn from `key` (a jax.random key): by
+    `jax.random.uniform` in the pure-JAX kernel, by the C++ kernels' own generator on the CPU
+    (`tempjax._native`). Deterministic for a key, the shape of `scores` and the kernels that
+    run. Maps with at most `n` features keep them all. -inf scores have weight 0 (drawn only
+    when nothing else is left); +inf scores are drawn first.
     """
     batch = _Batch.of(scores, groups, num_groups)
     n = _count_parameter("n", n, batch.leading)
@@ -90,42 +94,81 @@ def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAU
 
 # -- kernels on [R, F] rows (jit-able; groups None: one map per row) ---------------------------
 
+class _Kernels(NamedTuple):
+    """The passes of a selection that have a C++ kernel on the CPU, all of one kind.
+
+    sizes(ids [N] int32, count) -> (features of every segment [count] int32, whether the ids
+    never decrease); perturbed(scores [R, F], key, segments, eps) -> Monte-Carlo keys [R F]
+    float32; keep(values [R F], segments, want [R, G], ties) -> [R F] bool."""
+
+    sizes: Callable
+    perturbed: Callable
+    keep: Callable
+
+
+def _dispatch(body, *operands):
+    """body(kernels, *operands) with the C++ kernels on the CPU where they are built, else (and
+    on other platforms) the pure-JAX kernels: the one choice of kernels of a call."""
+    if not _native.available():
+        return body(_JAX_KERNELS, *operands)
+    return lax.platform_dependent(*operands, cpu=partial(body, _CPP_KERNELS),
+                                  default=partial(body, _JAX_KERNELS))
+
+
 @partial(jax.jit, static_argnums=3)
 def _n_best(scores, n, groups, num_groups):
-    segments = _segments(scores.shape, groups, num_groups)
-    want = jnp.minimum(n[:, None], segments.sizes)
-    return _keep(scores, segments, want, ties=False).reshape(scores.shape)
+    return _dispatch(partial(_n_best_with, num_groups=num_groups), scores, n, groups)
 
 
 @partial(jax.jit, static_argnums=3)
 def _quantile(scores, p, groups, num_groups):
-    segments = _segments(scores.shape, groups, num_groups)
-    want = _quantile_want(scores, p, segments)
-    return _keep(scores, segments, want, ties=True).reshape(scores.shape)
+    return _dispatch(partial(_quantile_with, num_groups=num_groups), scores, p, groups)
 
 
 @partial(jax.jit, static_argnums=(4, 5))
 def _monte_carlo(scores, n, key, groups, num_groups, eps):
-    segments = _segments(scores.shape, groups, num_groups)
-    want = jnp.minimum(n[:, None], segments.sizes)
-    return _keep(_perturbed(scores, key, segments, eps), segments, want,
-                 ties=False).reshape(scores.shape)
+    return _dispatch(partial(_monte_carlo_with, num_groups=num_groups, eps=eps), scores, n, key,
+                     groups)
 
 
 def _any(code, parameter, key, scores, groups, num_groups: int, eps: float):
     """Any strategy with its kind as data (`KINDS.index(kind)`, may be traced): one compiled
     function serves them all, and a batch of strategies vmaps. scores [R, F], groups as above."""
-    segments = _segments(scores.shape, groups, num_groups)
+    return _dispatch(partial(_any_with, num_groups=num_groups, eps=eps), code, parameter, key,
+                     scores, groups)
+
+
+def _n_best_with(kernels: _Kernels, scores, n, groups, num_groups):
+    segments = _segments(kernels, scores.shape, groups, num_groups)
+    want = jnp.minimum(n[:, None], segments.sizes)
+    return kernels.keep(scores, segments, want, False).reshape(scores.shape)
+
+
+def _quantile_with(kernels: _Kernels, scores, p, groups, num_groups):
+    segments = _segments(kernels, scores.shape, groups, num_groups)
+    want = _quantile_want(scores, p, segments)
+    return kernels.keep(scores, segments, want, True).reshape(scores.shape)
+
+
+def _monte_carlo_with(kernels: _Kernels, scores, n, key, groups, num_groups, eps):
+    segments = _segments(kernels, scores.shape, groups, num_groups)
+    want = jnp.minimum(n[:, None], segments.sizes)
+    return kernels.keep(kernels.perturbed(scores, key, segments, eps), segments, want,
+                        False).reshape(scores.shape)
+
+
+def _any_with(kernels: _Kernels, code, parameter, key, scores, groups, num_groups, eps):
+    segments = _segments(kernels, scores.shape, groups, num_groups)
     is_quantile, is_monte_carlo = code == KINDS.index("quantile"), code == KINDS.index(
         "monte_carlo")
-    values = lax.cond(is_monte_carlo, lambda: _perturbed(scores, key, segments, eps),
+    values = lax.cond(is_monte_carlo, lambda: kernels.perturbed(scores, key, segments, eps),
                       lambda: scores.reshape(-1).astype(jnp.float32))
     count = jnp.clip(jnp.round(parameter), 0, _LARGEST_COUNT).astype(jnp.int32)
     want = jnp.where(code == KINDS.index("all"), segments.sizes,
                      jnp.where(is_quantile, _quantile_want(scores, parameter[None], segments),
                                jnp.minimum(count, segments.sizes)))
     ties = (code == KINDS.index("all")) | is_quantile
-    return _keep(values, segments, want, ties).reshape(scores.shape)
+    return kernels.keep(values, segments, want, ties).reshape(scores.shape)
 
 
 def _quantile_want(scores, p, segments: _Segments):
@@ -148,33 +191,23 @@ def _quantile_want(scores, p, segments: _Segments):
     return jnp.where(sizes > 0, sizes - rank.astype(jnp.int32), 0)
 
 
-def _perturbed(scores, key, segments: _Segments, eps: float):
+def _noise_width(scores) -> int:
+    """The width of the rows the Monte-Carlo noise is drawn for: the bucketed width of `scores`
+    [R, F], so that padding (or its absence in compiled callers) never changes the draw of a
+    feature."""
+    return bucket(scores.shape[1])
+
+
+def _perturbed_jax(scores, key, segments: _Segments, eps: float):
     """[R F] float32 Monte-Carlo keys whose top n are a roulette-wheel draw without replacement:
     Gumbel-top-k in its exponential form (the exponential race), weight x scale / E with
-    E = -log(u) for u = `jax.random.uniform(key, minval=tiny)`. That orders the features as
-    log(weight) + g orders them, with g = -log(E) the noise of `jax.random.gumbel` (the key is the
-    exponential of that one, scaled), at a third of the logarithms. scale: per map, the power of
-    two that brings its largest weight into [1, 2), so that no key overflows; a weight below
-    about 2**-119 of its map's largest can count as 0 (its key below float32's smallest normal
-    number). On the CPU a C++ kernel computes the same bits (XLA:CPU runs the threefry hash in a
-    loop, far below memory speed)."""
+    E = -log(u) for u = `jax.random.uniform(key, minval=tiny)` drawn for rows of
+    `_noise_width`. That orders the features as log(weight) + g orders them, with g = -log(E)
+    the noise of `jax.random.gumbel` (the key is the exponential of that one, scaled), at a
+    third of the logarithms. scale: per map, the power of two that brings its largest weight
+    into [1, 2), so that no key overflows; a weight below about 2**-119 of its map's largest can
+    count as 0 (its key below float32's smallest normal number)."""
     flat = scores.reshape(-1).astype(jnp.float32)
-    # Noise for the bucketed width, so that padding (or its absence in compiled callers) never
-    # changes the draw of a feature.
-    rows, width = scores.shape
-    noise_width = bucket(width)
-    key_data = _threefry_key_data(key)
-    if key_data is None or not _native.available():
-        return _perturbed_xla(flat, key, segments, eps, noise_width)
-    return lax.platform_dependent(
-        flat, default=lambda flat: _perturbed_xla(flat, key, segments, eps, noise_width),
-        cpu=lambda flat: _native.monte_carlo_keys(flat, segments.ids, segments.sizes.reshape(-1),
-                                                  segments.listed, key_data, width, noise_width,
-                                                  eps))
-
-
-def _perturbed_xla(flat, key, segments: _Segments, eps: float, noise_width: int):
-    """`_perturbed` of the scores flat [R F], with the noise drawn for rows of noise_width."""
     eps = np.float32(eps)
     finite = jnp.isfinite(flat)
     lowest = jax.ops.segment_min(jnp.where(finite, flat, jnp.inf), segments.ids, segments.count)
@@ -185,25 +218,29 @@ def _perturbed_xla(flat, key, segments: _Segments, eps: float, noise_width: int)
     exponent = (lax.bitcast_convert_type(highest - lowest + eps, jnp.uint32) >> 23) & 0xFF
     scale = lax.bitcast_convert_type((254 - jnp.clip(exponent, 1, 253)) << 23, jnp.float32)
     rows = flat.shape[0] // segments.width
-    uniform = jax.random.uniform(key, (rows, noise_width), jnp.float32,
+    uniform = jax.random.uniform(key, (rows, _noise_width(scores)), jnp.float32,
                                  minval=np.finfo(np.float32).tiny, maxval=1.0)
     return weights * _per_feature(scale, segments) / -jnp.log(
         uniform[:, :segments.width].reshape(-1))
 
 
-def _threefry_key_data(key):
-    """The two uint32 words of a threefry2x32 key whose bits jax.random draws as the C++ kernel
-    does (jax_threefry_partitionable), else None (the noise is then drawn by jax.random)."""
-    if not jax.config.jax_threefry_partitionable:
-        return None
+def _perturbed_cpp(scores, key, segments: _Segments, eps: float):
+    """`_perturbed_jax`'s keys (the same weights and scales) by the C++ kernel, whose noise is
+    its own: E = -log(u) with u from a counter-based generator (SplitMix64) seeded by the key's
+    data (`jax.random.key_data`) at the feature's place in its row of `_noise_width`, and its
+    own logarithm. XLA:CPU draws `jax.random`'s bits far below memory speed."""
+    width = scores.shape[1]
+    return _native.monte_carlo_keys(scores.reshape(-1), segments.ids, segments.sizes.reshape(-1),
+                                    segments.listed, _key_data(key), width, _noise_width(scores),
+                                    eps)
+
+
+def _key_data(key) -> jax.Array:
+    """The uint32 words of a jax.random key: a typed key's data, or a raw key (as
+    `jax.random.PRNGKey` gives) as it is."""
     if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if str(jax.random.key_impl(key)) != "threefry2x32" or key.shape:
-            return None
         return jax.random.key_data(key)
-    if key.dtype == jnp.uint32 and key.shape == (2,) and (
-            jax.config.jax_default_prng_impl == "threefry2x32"):
-        return key  # a raw key (jax.random.PRNGKey)
-    return None
+    return key
 
 
 # -- strategies as values ---------------------------------------------------------------------------
@@ -345,7 +382,7 @@ class _Segments(NamedTuple):
     listed: jax.Array
 
 
-def _segments(shape, groups, num_groups: int) -> _Segments:
+def _segments(kernels: _Kernels, shape, groups, num_groups: int) -> _Segments:
     rows, width = shape
     row = jnp.arange(rows, dtype=jnp.int32)[:, None]
     if groups is None:
@@ -354,32 +391,26 @@ def _segments(shape, groups, num_groups: int) -> _Segments:
     ids = (row * num_groups + groups).reshape(-1)
     if groups.ndim == 1:
         # Every row's ids are its groups plus row x G: listed exactly where the groups are sorted.
-        sizes, listed = _sizes(groups, num_groups)
+        sizes, listed = kernels.sizes(groups, num_groups)
         sizes = jnp.broadcast_to(sizes, (rows, num_groups))
     else:
-        sizes, listed = _sizes(ids, rows * num_groups)
+        sizes, listed = kernels.sizes(ids, rows * num_groups)
         sizes = sizes.reshape(rows, num_groups)
     return _Segments(ids, rows * num_groups, sizes, width, listed)
 
 
-def _sizes(ids: jax.Array, count: int):
+def _sizes_jax(ids: jax.Array, count: int):
     """(features of every segment [count] int32, whether the ids [N] never decrease)."""
-    def xla(ids):
-        listed = jnp.all(ids[1:] >= ids[:-1])
+    listed = jnp.all(ids[1:] >= ids[:-1])
 
-        def searched():  # binary search, where the segments are listed in order
-            bounds = jnp.searchsorted(ids, jnp.arange(count + 1, dtype=ids.dtype))
-            return jnp.diff(bounds).astype(jnp.int32)
+    def searched():  # binary search, where the segments are listed in order
+        bounds = jnp.searchsorted(ids, jnp.arange(count + 1, dtype=ids.dtype))
+        return jnp.diff(bounds).astype(jnp.int32)
 
-        def counted():
-            return jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, count)
+    def counted():
+        return jax.ops.segment_sum(jnp.ones(ids.shape, jnp.int32), ids, count)
 
-        return lax.cond(listed, searched, counted), listed
-
-    if not _native.available():
-        return xla(ids)
-    return lax.platform_dependent(ids, default=xla,
-                                  cpu=lambda ids: _native.segment_sizes(ids, count))
+    return lax.cond(listed, searched, counted), listed
 
 
 def _per_feature(values: jax.Array, segments: _Segments) -> jax.Array:
@@ -481,30 +512,27 @@ def _choose_bin(counts, remaining):
     return chosen, above, equal
 
 
-def _keep(values, segments: _Segments, want, ties) -> jax.Array:
+def _keep_jax(values, segments: _Segments, want, ties) -> jax.Array:
     """[R F] bool: the `want` [R, G] largest `values` [R, F] (ordered by `_keys`) of every
     segment; values equal to a segment's threshold are all kept where `ties` (a bool, may be
-    traced), else the lower indices first."""
+    traced), else the lower indices first. By the radix select of this module."""
+    return _keep_radix(_keys(values), segments, want, ties)
+
+
+def _keep_cpp(values, segments: _Segments, want, ties) -> jax.Array:
+    """`_keep_jax` by the C++ kernel, which does the same per segment, in cache, one bit at a
+    time. It takes float32 values (it orders them itself: no array of keys) or 32-bit keys;
+    64-bit values go to the radix select."""
     values = values.reshape(-1)
-    # The C++ kernel takes float32 values (it orders them itself: no array of keys) or 32-bit
-    # keys.
     keys = values if values.dtype == jnp.float32 else _keys(values)
-    if keys.dtype not in (jnp.float32, jnp.uint32) or not _native.available():
-        return _keep_xla(_keys(values), segments, want, ties)
-
-    def native(keys, want, ties):
-        return _native.keep(keys, segments.ids, want.reshape(-1), segments.sizes.reshape(-1),
-                            segments.listed, ties)
-
-    def xla(keys, want, ties):
-        return _keep_xla(_keys(keys), segments, want, ties)
-
-    return lax.platform_dependent(keys, want, jnp.asarray(ties), cpu=native, default=xla)
+    if keys.dtype not in (jnp.float32, jnp.uint32):
+        return _keep_radix(_keys(values), segments, want, ties)
+    return _native.keep(keys, segments.ids, want.reshape(-1), segments.sizes.reshape(-1),
+                        segments.listed, ties)
 
 
-def _keep_xla(keys, segments: _Segments, want, ties) -> jax.Array:
-    """`_keep` by the radix select of this module (the C++ kernel does the same per segment, in
-    cache, one bit at a time)."""
+def _keep_radix(keys, segments: _Segments, want, ties) -> jax.Array:
+    """`_keep_jax` of the keys [R F] of the values."""
     threshold, remaining, equal, low = _threshold(keys, segments, jnp.ones(keys.shape, bool), want)
     above, at_threshold = _compared(keys, threshold, low, segments)
     needed = _per_feature(remaining, segments)
@@ -545,16 +573,21 @@ def _compared(keys, threshold, low, segments: _Segments):
     return truncated > per_feature, truncated == per_feature
 
 
+# The two kinds of kernels (`_dispatch` picks one per call).
+_JAX_KERNELS = _Kernels(_sizes_jax, _perturbed_jax, _keep_jax)
+_CPP_KERNELS = _Kernels(_native.segment_sizes, _perturbed_cpp, _keep_cpp)
+
+
 # -- validation ---------------------------------------------------------------------------------
 
-def _concrete(value) -> bool:
-    return not isinstance(value, jax.core.Tracer)
+_concrete = _checks.is_concrete
 
 
 class _Batch(NamedTuple):
     """Scores as rows [R, F'] for the kernels, with their groups [F'] or [R, F'] (None: one map per
     row) and static num_groups. Concrete inputs are checked and padded to shape buckets (padding
-    features in a map of their own) so that calls of similar size share one compilation."""
+    features in a map of their own) so that calls of similar size share one compilation; traced
+    ones are checked for their shapes (`tempjax._checks` serves both)."""
 
     scores: jax.Array
     groups: jax.Array | None
@@ -570,26 +603,27 @@ class _Batch(NamedTuple):
 
     @classmethod
     def of(cls, scores, groups, num_groups) -> "_Batch":
-        if num_groups is not None:
-            num_groups = _checks.count("num_groups", num_groups)
-        if not _concrete(scores) or not _concrete(groups):
-            return cls._traced(scores, groups, num_groups)
-        array = _checks.as_numeric("scores", scores)
-        if array.ndim == 0:
-            raise ValueError("scores must have at least 1 dimension (features last), got a scalar")
-        _check_not_nan(array)
-        shape = array.shape
+        array = _checks.features_last("scores", scores)
+        shape = tuple(array.shape)
         width = shape[-1]
+        # Inside compiled code the largest id is unknown: every feature could be its own map.
+        group_array, count = _checks.group_ids(groups, shape, num_groups, batched=True,
+                                               of="scores", traced_count=width)
+        if not _concrete(array, group_array):
+            rows = jnp.asarray(array).reshape(-1, width)
+            if group_array is not None:
+                group_array = jnp.asarray(group_array)
+                if group_array.ndim > 1:
+                    group_array = group_array.reshape(-1, width)
+            return cls(rows, group_array, count, shape)
+        _checks.check_not_nan("scores", array, "; a score must be a number (-inf is allowed: "
+                                               "the lowest score)")
         rows = array.reshape(-1, width)
         padded = bucket(width)
-        if groups is None:
-            if num_groups not in (None, 1):
-                raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
-            group_array, count = np.zeros(width, np.int32), 1
-        else:
-            group_array, count = _checked_groups(groups, shape, num_groups)
-        if groups is None and padded == width:
-            return cls(jnp.asarray(rows), None, 1, shape)
+        if group_array is None:
+            if padded == width:
+                return cls(jnp.asarray(rows), None, 1, shape)
+            group_array = np.zeros(width, np.int32)
         # One more map for the padding features; the map count is bucketed too.
         total = bucket(count + 1)
         pad = padded - width
@@ -602,49 +636,6 @@ class _Batch(NamedTuple):
             group_array = np.pad(group_array.reshape(-1, width), ((0, 0), (0, pad)),
                                  constant_values=total - 1)
         return cls(jnp.asarray(rows), jnp.asarray(group_array), total, shape)
-
-    @classmethod
-    def _traced(cls, scores, groups, num_groups) -> "_Batch":
-        scores = jnp.asarray(scores)
-        if scores.ndim == 0:
-            raise ValueError("scores must have at least 1 dimension (features last), got a scalar")
-        shape = tuple(scores.shape)
-        rows = scores.reshape(-1, shape[-1])
-        if groups is None:
-            if num_groups not in (None, 1):
-                raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
-            return cls(rows, None, 1, shape)
-        groups = jnp.asarray(groups)
-        if groups.shape != shape[-1:] and groups.shape != shape:
-            raise ValueError(f"groups must have shape {shape[-1:]} or {shape} (the scores), got "
-                             f"{tuple(groups.shape)}")
-        if groups.ndim > 1:
-            groups = groups.reshape(-1, shape[-1])
-        # Inside compiled code the largest id is unknown: every feature could be its own map.
-        count = shape[-1] if num_groups is None else num_groups
-        return cls(rows, groups.astype(jnp.int32), max(count, 1), shape)
-
-
-def _check_not_nan(array: np.ndarray) -> None:
-    if np.issubdtype(array.dtype, np.floating):
-        nan = np.isnan(array)
-        if nan.any():
-            flat = int(np.flatnonzero(nan)[0])
-            index = ", ".join(str(i) for i in np.unravel_index(flat, array.shape))
-            raise ValueError(f"scores[{index}] is NaN; a score must be a number (-inf is allowed: "
-                             "the lowest score)")
-
-
-def _checked_groups(groups, shape, num_groups) -> tuple[np.ndarray, int]:
-    """(groups as int32 [F] or of `shape`, the number of maps)."""
-    array = _checks.as_numeric("groups", groups)
-    if array.shape != shape[-1:] and array.shape != tuple(shape):
-        raise ValueError(f"groups must have shape {shape[-1:]} or {tuple(shape)} (the scores), got "
-                         f"{array.shape}")
-    if num_groups is None:
-        num_groups = int(array.max()) + 1 if array.size else 1
-    checked = _checks.as_indices("groups", array.reshape(-1), max(num_groups, 1))
-    return checked.reshape(array.shape), max(num_groups, 1)
 
 
 def _count_parameter(name: str, value, leading) -> jax.Array:

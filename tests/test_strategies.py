@@ -1,6 +1,8 @@
 """Selection strategies: per-map semantics against plain re-statements, Monte-Carlo statistics,
 batching, compilation, bad input."""
+import itertools
 import math
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -11,8 +13,23 @@ from hypothesis import strategies as st
 
 import tempjax as tj
 from helpers import compiled_functions
+from tempjax import _native
 
 S = tj.strategies
+
+# The Monte-Carlo draw is a contract of distribution for each kind of kernels: both are tested
+# here, in this process, by calling the kernel body with the kernels of one kind.
+KERNELS = {"jax": S._JAX_KERNELS, "cpp": S._CPP_KERNELS}
+
+
+def monte_carlo_by(kind, scores, n, key, groups=None, num_groups=None, eps=S.DEFAULT_EPS):
+    """S.monte_carlo with the kernels of `kind` ('jax': pure JAX, 'cpp': the C++ kernels)."""
+    if kind == "cpp" and not _native.available():
+        pytest.skip("the C++ kernels are not loaded (not built, or TEMPJAX_NATIVE=0)")
+    batch = S._Batch.of(scores, groups, num_groups)
+    n = S._count_parameter("n", n, batch.leading).reshape(-1)
+    body = partial(S._monte_carlo_with, KERNELS[kind], num_groups=batch.num_groups, eps=eps)
+    return np.asarray(batch.restore(jax.jit(body)(batch.scores, n, key, batch.groups)))
 
 
 # -- plain re-statements --------------------------------------------------------------------
@@ -199,24 +216,118 @@ def test_monte_carlo_single_draws_follow_the_roulette_wheel():
     np.testing.assert_array_equal(np.asarray(draws).sum(axis=1), 3)  # one per map, every key
 
 
-def test_monte_carlo_is_gumbel_top_k_with_jax_random_gumbel_noise():
-    """Every map's draw is its n best log(weight) + g, with g the noise of jax.random.gumbel
-    (recomputed here in float64 from the same uniforms), wherever float32 can tell the n-th of
-    those keys from the next: also for weights spanning the whole float32 range."""
+def inclusion_probabilities(weights, n):
+    """P(feature i is among n drawn one after the other without replacement, each with
+    probability proportional to its weight among those left): every ordered draw enumerated."""
+    probabilities = np.zeros(len(weights))
+    for order in itertools.permutations(range(len(weights)), n):
+        probability, left = 1.0, float(np.sum(weights))
+        for i in order:
+            probability *= weights[i] / left
+            left -= weights[i]
+        probabilities[list(order)] += probability
+    return probabilities
+
+
+@pytest.mark.parametrize("kind", ["jax", "cpp"])
+@pytest.mark.parametrize("layout", ["rows", "shuffled groups"])
+@pytest.mark.parametrize("n", [2, 3])
+def test_monte_carlo_inclusion_follows_successive_sampling(kind, layout, n):
+    """Over 4000 draws (one per row of one call), every feature's selection frequency is its
+    inclusion probability under successive sampling without replacement proportional to
+    score - min + eps, within 4.5 binomial standard deviations."""
+    draws, eps = 4000, 0.7
+    scores = np.array([0.0, 0.5, 1.3, 2.0, 3.1, 4.4], np.float32)
+    weights = scores.astype(np.float64) - scores.min() + eps
+    expected = inclusion_probabilities(weights, n)
+    np.testing.assert_allclose(expected.sum(), n)
+    if layout == "rows":  # one map per row
+        keep = monte_carlo_by(kind, np.tile(scores, (draws, 1)), n, jax.random.key(11), eps=eps)
+        chosen = keep
+    else:  # two maps in every row, their features interleaved (the maps are not listed)
+        order = np.array([0, 6, 1, 7, 2, 8, 3, 9, 4, 10, 5, 11])
+        row = np.concatenate([scores, scores[::-1] + np.float32(5.0)])[order]
+        groups = np.array([0] * 6 + [1] * 6)[order]
+        keep = monte_carlo_by(kind, np.tile(row, (draws, 1)), n, jax.random.key(12), groups,
+                              eps=eps)
+        np.testing.assert_array_equal(keep[:, groups == 1].sum(axis=1), n)
+        position = np.argsort(order)  # where feature i of the concatenation is in a row
+        chosen = keep[:, position[:6]]  # map 0 in the order of `scores`
+        np.testing.assert_allclose(
+            keep[:, position[6:]].mean(axis=0), inclusion_probabilities(weights[::-1], n),
+            atol=4.5 * np.sqrt(0.25 / draws))
+    np.testing.assert_array_equal(chosen.sum(axis=1), n)
+    frequency = chosen.mean(axis=0)
+    sigma = np.sqrt(expected * (1 - expected) / draws)
+    assert np.all(np.abs(frequency - expected) <= 4.5 * sigma), (frequency, expected, sigma)
+
+
+@pytest.mark.parametrize("kind", ["jax", "cpp"])
+def test_monte_carlo_is_deterministic_for_a_key_and_differs_between_keys(kind):
+    rng = np.random.default_rng(6)
+    scores = rng.normal(size=(3, 500)).astype(np.float32)
+    groups = rng.integers(0, 9, 500)
+    draws = [monte_carlo_by(kind, scores, 10, key, groups)
+             for key in (jax.random.key(1), jax.random.key(1), jax.random.PRNGKey(1),
+                         jax.random.key(2), jax.random.fold_in(jax.random.key(1), 1))]
+    np.testing.assert_array_equal(draws[0], draws[1])
+    np.testing.assert_array_equal(draws[0], draws[2])  # the same key as a raw key
+    for other in draws[3:]:
+        assert (draws[0] != other).any()
+    # The noise is drawn for rows of the bucketed width (512): features added within it (or
+    # the padding up to it) change no feature's draw.
+    wide = np.concatenate([scores, np.full((3, 10), -np.inf, np.float32)], axis=1)
+    wide_groups = np.concatenate([groups, np.full(10, 9)])
+    padded = monte_carlo_by(kind, wide, 10, jax.random.key(1), wide_groups)
+    np.testing.assert_array_equal(padded[:, :500], draws[0])
+
+
+MIX_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+
+
+def mix64(z):
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def cpp_uniforms(key, noise_width, width):
+    """The C++ kernels' uniforms of one row, as kernels.cc documents them: SplitMix64 seeded
+    by the key's words, element c is (2k + 1) / 2**24, k the top 23 bits of output c + 1."""
+    words = np.asarray(jax.random.key_data(key)).astype(np.uint64).reshape(-1)
+    seed = np.uint64(0)
+    with np.errstate(over="ignore"):
+        for i in range(0, len(words), 2):
+            chunk = words[i] << np.uint64(32) | words[i + 1] if i + 1 < len(words) else words[i]
+            seed = mix64((seed ^ chunk) + MIX_GAMMA)
+        counters = np.arange(width, dtype=np.uint64)
+        bits = mix64(seed + (counters + np.uint64(1)) * MIX_GAMMA)
+    assert noise_width >= width
+    return ((bits >> np.uint64(40)) | np.uint64(1)).astype(np.float64) * 2.0 ** -24
+
+
+@pytest.mark.parametrize("kind", ["jax", "cpp"])
+def test_monte_carlo_is_gumbel_top_k_of_its_noise(kind):
+    """Every map's draw is its n best log(weight) + g, with g = -log(-log(u)) the Gumbel noise
+    of the kernels' uniforms u (jax.random.uniform's for the pure-JAX kernels, the C++ kernels'
+    own generator for those; recomputed here in float64), wherever float32 can tell the n-th
+    of those keys from the next: also for weights spanning the whole float32 range."""
     rng = np.random.default_rng(8)
     features, size, n = 100_000, 200, 20
     groups = np.arange(features) // size
     scores = rng.normal(size=features).astype(np.float32)
     scores[groups == 3] = rng.uniform(-1.5e38, 1.5e38, size).astype(np.float32)
     key = jax.random.key(4)
-    keep = np.asarray(S.monte_carlo(scores, n, key, groups))
+    keep = monte_carlo_by(kind, scores, n, key, groups)
     # The noise of the features of a row: its first F of the row's bucketed width.
-    noise_shape = (1, tj._time.bucket(features))
-    uniform = np.asarray(jax.random.uniform(key, noise_shape, jnp.float32,
-                                            minval=np.finfo(np.float32).tiny, maxval=1.0))
-    gumbel = -np.log(-np.log(uniform[0, :features].astype(np.float64)))
-    np.testing.assert_allclose(gumbel, np.asarray(jax.random.gumbel(key, noise_shape))[
-        0, :features], atol=2e-5)
+    noise_width = tj._time.bucket(features)
+    if kind == "jax":
+        uniform = np.asarray(jax.random.uniform(key, (1, noise_width), jnp.float32,
+                                                minval=np.finfo(np.float32).tiny, maxval=1.0))
+        uniform = uniform[0, :features].astype(np.float64)
+    else:
+        uniform = cpp_uniforms(key, noise_width, features)
+    gumbel = -np.log(-np.log(uniform))
     ambiguous = 0
     for group in range(features // size):
         members = np.flatnonzero(groups == group)

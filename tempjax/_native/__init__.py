@@ -1,46 +1,46 @@
 """C++ CPU kernels, called from compiled JAX code through the XLA FFI, for the passes XLA:CPU
 runs far below memory speed: the sliding average's per-map weighted sum (a gather fused into a
 reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, and
-the Monte-Carlo keys (jax.random's threefry bits, a loop of 20 rounds, and their logarithms).
+the Monte-Carlo keys (the exponential race).
 
-The kernels are compiled on first use with the machine's C++ compiler (`$CXX`, else c++, g++ or
-clang++), for its CPU, against the FFI headers of the installed jaxlib, into
-`<tempjax cache>/native/`, and reused while the source, jaxlib, the compiler and the CPU stay the
-same. Where that fails (a warning says why) or `TEMPJAX_NATIVE=0`, `available()` is False and the
-callers run their pure-JAX kernels instead: the same results up to float32 rounding, slower on a
-CPU. Other platforms (GPUs) always run the pure-JAX kernels.
+The kernels are compiled by the package build (setup.py) into extension modules of this package,
+one per instruction set: `_kernels` (the baseline: x86-64, or the plain build on other
+architectures), `_kernels_v3` (x86-64-v3: AVX2, FMA) and `_kernels_v4` (x86-64-v4: AVX-512).
+When they are first needed, the baseline module is imported and asked which of the others this
+CPU runs; the best of those is imported (never one the CPU cannot run) and its handlers are
+registered as FFI targets for the CPU. Nothing is compiled at import or trace time.
+
+`available()` is False where `TEMPJAX_NATIVE=0` (quietly) or where the package was installed
+without them (no C++ compiler at install time: one RuntimeWarning says so); the callers then run
+their pure-JAX kernels, which compute the same results up to float32 rounding, slower on a CPU
+(the Monte-Carlo keys: the same distribution, from other random numbers). Other platforms (GPUs)
+always run the pure-JAX kernels.
 """
 from __future__ import annotations
 
-import ctypes
-import hashlib
+import importlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import threading
 import warnings
-from importlib import resources
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import jaxlib
 import numpy as np
 
-from .._cache import default_cache_folder
+from jax import ffi as _ffi
 
-_SOURCE = "kernels.cc"
+# The extension modules, best instruction set first, by the variant names the baseline reports.
+_BASELINE = "_kernels"
+_VARIANTS = {"x86-64-v4": "_kernels_v4", "x86-64-v3": "_kernels_v3"}
 _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempjax_keep_f32",
             "tempjax_monte_carlo_keys", "tempjax_segment_sizes")
-_COMPILERS = ("c++", "g++", "clang++")
 _lock = threading.Lock()
 _loaded: bool | None = None
+_variant: str | None = None
 
 
 def available() -> bool:
-    """Whether the C++ kernels are compiled and registered (compiles them on the first call)."""
+    """Whether the C++ kernels are built and registered (loads them on the first call)."""
     global _loaded
     with _lock:
         if _loaded is None:
@@ -48,12 +48,18 @@ def available() -> bool:
     return _loaded
 
 
+def variant() -> str | None:
+    """The instruction set of the loaded kernels ('x86-64-v4', 'x86-64-v3', 'x86-64', or
+    'plain' off x86-64), None where they are not loaded."""
+    return _variant if available() else None
+
+
 def weighted_by_group(weights: jax.Array, group: jax.Array, states: jax.Array) -> jax.Array:
     """sum_t weights[group[f], t] * states[f, t]: [F] float32. weights [M, T] float32, group [F]
     int32 in [0, M), states [F, T] int8."""
     _require()
     result = jax.ShapeDtypeStruct(group.shape, jnp.float32)
-    return jax.ffi.ffi_call("tempjax_weighted_by_group", result, vmap_method="sequential")(
+    return _ffi.ffi_call("tempjax_weighted_by_group", result, vmap_method="sequential")(
         weights.astype(jnp.float32), group.astype(jnp.int32), states.astype(jnp.int8))
 
 
@@ -68,7 +74,7 @@ def vote(dx: jax.Array, mask: jax.Array, group: jax.Array, maps: int, bins: int,
                jax.ShapeDtypeStruct((rows * maps,), jnp.int32),
                jax.ShapeDtypeStruct((rows * maps, bins), jnp.int32),
                jax.ShapeDtypeStruct((rows, width), jnp.bool_))
-    call = jax.ffi.ffi_call("tempjax_vote", results, vmap_method="sequential")
+    call = _ffi.ffi_call("tempjax_vote", results, vmap_method="sequential")
     return call(dx.astype(jnp.float32), mask.astype(jnp.bool_), group.astype(jnp.int32),
                 maps=np.int64(maps), bins=np.int64(bins), bin_width=np.float32(bin_width),
                 tolerance=np.float32(tolerance), min_inliers=np.int64(min_inliers))
@@ -86,7 +92,7 @@ def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
         raise TypeError(f"keep takes uint32 keys or float32 values, got {keys.dtype}")
     target = "tempjax_keep" if keys.dtype == jnp.uint32 else "tempjax_keep_f32"
     result = jax.ShapeDtypeStruct(keys.shape, jnp.bool_)
-    return jax.ffi.ffi_call(target, result, vmap_method="sequential")(
+    return _ffi.ffi_call(target, result, vmap_method="sequential")(
         keys, segment.astype(jnp.int32), want.astype(jnp.int32), sizes.astype(jnp.int32),
         jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
 
@@ -94,16 +100,19 @@ def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
 def monte_carlo_keys(values: jax.Array, segment: jax.Array, sizes: jax.Array,
                      listed: jax.Array, key_data: jax.Array, width: int, noise_width: int,
                      eps: float) -> jax.Array:
-    """[N] float32 Monte-Carlo keys of `tempjax.strategies._perturbed`, bit for bit, for values [N]
-    in rows of `width` whose noise is drawn for rows of `noise_width`, a threefry2x32 key given as
-    its two uint32 words `key_data` (jax_threefry_partitionable on, JAX's default), and segment,
-    sizes and listed as for `keep`."""
+    """[N] float32 Monte-Carlo keys (the exponential race of
+    `tempjax.strategies._perturbed_jax`) for values [N] in rows of `width` whose noise is drawn
+    for rows of `noise_width`, with the noise of the random key whose data
+    (`jax.random.key_data`, any number of uint32 words) is `key_data`, and segment, sizes and
+    listed as for `keep`. The noise is the C++ kernels' own (SplitMix64 of the key and the
+    element's place; kernels.cc documents it): the same key gives the same keys here, not those
+    of the pure-JAX kernel."""
     _require()
     result = jax.ShapeDtypeStruct(values.shape, jnp.float32)
-    return jax.ffi.ffi_call("tempjax_monte_carlo_keys", result, vmap_method="sequential")(
+    return _ffi.ffi_call("tempjax_monte_carlo_keys", result, vmap_method="sequential")(
         values.astype(jnp.float32), segment.astype(jnp.int32), sizes.astype(jnp.int32),
-        jnp.asarray(listed, jnp.bool_), key_data.astype(jnp.uint32), width=np.int64(width),
-        noise_width=np.int64(noise_width), eps=np.float32(eps))
+        jnp.asarray(listed, jnp.bool_), key_data.reshape(-1).astype(jnp.uint32),
+        width=np.int64(width), noise_width=np.int64(noise_width), eps=np.float32(eps))
 
 
 def segment_sizes(segment: jax.Array, count: int):
@@ -111,76 +120,46 @@ def segment_sizes(segment: jax.Array, count: int):
     listed: a bool scalar, whether the ids never decrease) of segment ids [N] int32."""
     _require()
     results = (jax.ShapeDtypeStruct((count,), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
-    return jax.ffi.ffi_call("tempjax_segment_sizes", results, vmap_method="sequential")(
+    return _ffi.ffi_call("tempjax_segment_sizes", results, vmap_method="sequential")(
         segment.astype(jnp.int32))
 
 
 def _require() -> None:
     if not available():
-        raise RuntimeError("the tempjax C++ kernels are not available on this machine (see the "
-                           "warning above); call tempjax._native.available() first")
+        raise RuntimeError("the tempjax C++ kernels are not available (not built, or "
+                           "TEMPJAX_NATIVE=0); call tempjax._native.available() first")
+
+
+def switched_off() -> bool:
+    """Whether TEMPJAX_NATIVE selects the pure-JAX kernels (0, false, no or off)."""
+    return os.environ.get("TEMPJAX_NATIVE", "").strip().lower() in ("0", "false", "no", "off")
 
 
 def _load() -> bool:
-    if os.environ.get("TEMPJAX_NATIVE", "").strip().lower() in ("0", "false", "no", "off"):
+    global _variant
+    if switched_off():
         return False
     try:
-        library = ctypes.cdll.LoadLibrary(str(_compiled()))
-        for name in _TARGETS:
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, name)),
-                                        platform="cpu")
-    except (OSError, RuntimeError, ValueError, AttributeError, subprocess.SubprocessError) as error:
-        warnings.warn(f"tempjax runs its pure-JAX kernels, slower on a CPU, because its C++ "
-                      f"kernels could not be built: {error} (TEMPJAX_NATIVE=0 silences this)",
+        baseline = importlib.import_module(f"{__name__}.{_BASELINE}")
+    except ImportError as error:
+        warnings.warn(f"tempjax's C++ kernels are not built ({error}; the package was installed "
+                      "without a C++ compiler?): the pure-JAX kernels run, slower on a CPU. "
+                      "Reinstall tempjax where a C++ compiler is found to build them, or set "
+                      "TEMPJAX_NATIVE=0 to select the pure-JAX kernels without this warning.",
                       RuntimeWarning, stacklevel=3)
         return False
+    module = baseline
+    # Best first; a variant the build could not compile is skipped. The CPU check runs in the
+    # baseline module: a variant is imported only where this CPU runs its instructions.
+    for name in baseline.cpu_variants():
+        if name not in _VARIANTS:
+            continue
+        try:
+            module = importlib.import_module(f"{__name__}.{_VARIANTS[name]}")
+            break
+        except ImportError:
+            continue
+    for target in _TARGETS:
+        _ffi.register_ffi_target(target, module.targets[target], platform="cpu")
+    _variant = module.variant
     return True
-
-
-def _compiled() -> Path:
-    """The shared library for this machine, compiled if it is not in the cache yet."""
-    source = resources.files(__package__).joinpath(_SOURCE).read_bytes()
-    compiler = os.environ.get("CXX") or next(filter(None, map(shutil.which, _COMPILERS)), None)
-    if not compiler:
-        raise OSError(f"no C++ compiler found (tried {', '.join(_COMPILERS)}; set CXX)")
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True,
-                             timeout=60).stdout
-    # No floating-point traps: lets the compiler vectorise conditional float code.
-    flags = ["-O3", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-w", "-I",
-             jax.ffi.include_dir()]
-    digest = hashlib.sha256()
-    for part in (source, jaxlib.__version__, compiler, version, " ".join(flags),
-                 _cpu_identity()):
-        digest.update(part if isinstance(part, bytes) else part.encode())
-    folder = default_cache_folder() / "native"
-    library = folder / f"kernels-{digest.hexdigest()[:16]}.so"
-    if library.exists():
-        return library
-    folder.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder) as scratch:
-        source_path = Path(scratch) / _SOURCE
-        source_path.write_bytes(source)
-        output = Path(scratch) / library.name
-        errors = ""
-        # Tuned for this CPU where the compiler can (with full-width vectors where it has
-        # AVX-512: the Monte-Carlo keys take a fifth less time); else for the architecture's
-        # baseline.
-        for tuning in (["-march=native", "-mprefer-vector-width=512"], ["-march=native"], []):
-            built = subprocess.run([compiler, *tuning, *flags, str(source_path), "-o", str(output)],
-                                   capture_output=True, text=True, timeout=600)
-            if built.returncode == 0:
-                os.replace(output, library)
-                return library
-            errors = built.stderr.strip()[-2000:]
-        raise RuntimeError(f"{compiler} failed on {_SOURCE}: {errors}")
-
-
-def _cpu_identity() -> str:
-    """What -march=native compiles for: the CPU's model and feature flags."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.machine() + platform.processor()
-    lines = [line for line in text.splitlines() if line.startswith(("model name", "flags",
-                                                                     "Features", "CPU part"))]
-    return platform.machine() + "\n".join(sorted(set(lines)))

@@ -1,9 +1,18 @@
 // CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
 // states (sliding average), the histogram vote, the per-map selection of the strategies and their
-// Monte-Carlo keys (jax.random's threefry bits and XLA's logarithm). Called from compiled JAX code
-// through the XLA FFI; each computes what its pure-JAX counterpart computes
-// (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py), which serves other
-// platforms and machines without a C++ compiler.
+// Monte-Carlo keys (the exponential race, with tempjax's own counter-based generator and
+// logarithm). Called from compiled JAX code through the XLA FFI; each computes what its pure-JAX
+// counterpart computes (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py),
+// which serves other platforms and installs built without a C++ compiler; the Monte-Carlo keys
+// follow the same distribution, from other random numbers.
+//
+// Built by the package build (setup.py) into Python extension modules, one per instruction set
+// (x86-64-v4, x86-64-v3, baseline; one plain build elsewhere), each holding the FFI handlers as
+// capsules; the baseline module also tells which of the others this CPU runs
+// (tempjax/_native/__init__.py picks one when the library loads).
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>  // first, as Python asks
+
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -485,7 +494,7 @@ inline uint32_t KeyOf(float value) {
   return (bits & 0x80000000u) ? ~bits : (bits | 0x80000000u);
 }
 
-// The selection of tempjax.strategies._keep: keys [N] (uint32 keys, or float32 values whose
+// The selection of tempjax.strategies._keep_jax: keys [N] (uint32 keys, or float32 values whose
 // keys are taken), segment [N] int32 in [0, S) (a feature outside is never kept), want and sizes
 // [S] int32 (the features of every segment), listed [] bool (the segment ids never decrease),
 // ties [] bool -> keep [N] bool: the want[s] largest keys of every segment s, ties at a
@@ -497,8 +506,9 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S
                 ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::PRED> ties,
                 ffi::ResultBuffer<ffi::PRED> keep) {
   const int64_t count = keys.element_count(), segments = want.element_count();
-  if (segment.element_count() != count || sizes.element_count() != segments ||
-      listed.element_count() != 1 || ties.element_count() != 1)
+  if (static_cast<int64_t>(segment.element_count()) != count ||
+      static_cast<int64_t>(sizes.element_count()) != segments || listed.element_count() != 1 ||
+      ties.element_count() != 1)
     return ffi::Error::InvalidArgument("keep: keys and segment [N], want and sizes [S], "
                                        "listed and ties []");
   const auto* key = keys.typed_data();
@@ -610,66 +620,55 @@ ffi::Error SegmentSizes(ffi::ThreadPool pool, ffi::Buffer<ffi::S32> segment,
   return ffi::Error::Success();
 }
 
-inline uint32_t RotateLeft(uint32_t value, int bits) {
-  return (value << bits) | (value >> (32 - bits));
+// The Monte-Carlo noise: tempjax's own counter-based generator, SplitMix64 (Steele, Lea & Flood,
+// "Fast splittable pseudorandom number generators", OOPSLA 2014): output n of the stream `seed`
+// is Mix64(seed + n x kGamma). Element `counter` of a key's noise is output counter + 1 of the
+// stream whose seed is the key's words folded in 64 bits at a time (KeySeed).
+constexpr uint64_t kGamma = 0x9E3779B97F4A7C15ull;
+
+inline uint64_t Mix64(uint64_t z) {
+  z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+  z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+  return z ^ (z >> 31);
 }
 
-// jax.random.bits(key, shape) element `counter` for a threefry2x32 key (schedule: its two words
-// and their parity word) with jax_threefry_partitionable (JAX's defaults): the xor of the two
-// words of Threefry-2x32 (20 rounds) of the counter (counter >> 32, counter & 0xffffffff).
-inline uint32_t ThreefryBits(const uint32_t* schedule, uint64_t counter) {
-  uint32_t x0 = static_cast<uint32_t>(counter >> 32) + schedule[0];
-  uint32_t x1 = static_cast<uint32_t>(counter) + schedule[1];
-  static constexpr int kRotations[2][4] = {{13, 15, 26, 6}, {17, 29, 16, 24}};
-  for (int group = 0; group < 5; ++group) {
-    for (int round = 0; round < 4; ++round) {
-      x0 += x1;
-      x1 = RotateLeft(x1, kRotations[group % 2][round]);
-      x1 ^= x0;
-    }
-    x0 += schedule[(group + 1) % 3];
-    x1 += schedule[(group + 2) % 3] + static_cast<uint32_t>(group + 1);
+// The seed of a key's stream: words [w0, w1, ...] as 64-bit chunks c_j = w_2j << 32 | w_2j+1
+// (a last odd word alone), seed = Mix64(... Mix64(Mix64(c_0 + kGamma) ^ c_1 + kGamma) ...).
+// Mix64 is a bijection: distinct keys of two words (threefry's) give distinct seeds.
+inline uint64_t KeySeed(const uint32_t* words, int64_t count) {
+  uint64_t seed = 0;
+  for (int64_t i = 0; i < count; i += 2) {
+    const uint64_t chunk = i + 1 < count ? (uint64_t{words[i]} << 32) | words[i + 1]
+                                         : uint64_t{words[i]};
+    seed = Mix64((seed ^ chunk) + kGamma);
   }
-  return x0 ^ x1;
+  return seed;
 }
 
-// XLA:CPU's float32 natural logarithm, bit for bit: the Cephes polynomial its code generator
-// emits, with the same multiply-adds fused (checked against jnp.log on every float32, jaxlib
-// 0.10), so that the noise here is the noise of the pure-JAX kernel. Subnormal inputs count as
-// 0, as XLA flushes them; log(0) = -inf, log(+inf) = +inf, NaN for the rest below 0 and NaN.
-inline float Log(float input) {
-  const float smallest = std::numeric_limits<float>::min();
-  const float infinity = std::numeric_limits<float>::infinity();
-  // Selects on whole words, so that loops calling this vectorise.
-  auto where = [](bool condition, uint32_t yes, uint32_t no) {
-    const uint32_t mask = 0u - static_cast<uint32_t>(condition);
-    return (yes & mask) | (no & ~mask);
-  };
-  const uint32_t bits = BitCast<uint32_t>(input > smallest ? input : smallest);
-  const float mantissa = BitCast<float>((bits & 0x807FFFFFu) | 0x3F000000u);  // in [0.5, 1)
-  const bool below = mantissa < BitCast<float>(0x3F3504F3u);                   // sqrt(1/2)
-  const float x = (mantissa - 1.0f) + BitCast<float>(where(below, BitCast<uint32_t>(mantissa), 0));
-  const float exponent = (1.0f + static_cast<float>(static_cast<int32_t>(bits >> 23) - 127)) -
-                         BitCast<float>(where(below, 0x3F800000u, 0));
-  const float x2 = x * x, x3 = x2 * x;
-  auto constant = [](uint32_t word) { return BitCast<float>(word); };
-  float y0 = std::fma(x, constant(0x3D9021BBu), constant(0xBDEBD1B8u));
-  float y1 = std::fma(x, constant(0xBDFE5D4Fu), constant(0x3E11E9BFu));
-  float y2 = std::fma(x, constant(0x3E4CCEACu), constant(0xBE7FFFFCu));
-  y0 = std::fma(y0, x, constant(0x3DEF251Au));
-  y1 = std::fma(y1, x, constant(0xBE2AAE50u));
-  y2 = std::fma(y2, x, constant(0x3EAAAAAAu));
-  float y = std::fma(std::fma(y0, x3, y1), x3, y2);
-  y = std::fma(y, x3, constant(0xB95E8083u) * exponent);
-  const float result = std::fma(constant(0x3F318000u), exponent, std::fma(-0.5f, x2, x) + y);
-  const uint32_t word = where(!(input > 0.0f), 0xFFFFFFFFu, BitCast<uint32_t>(result));
-  return BitCast<float>(where(std::fabs(input) < smallest, 0xFF800000u,
-                              where(input == infinity, 0x7F800000u, word)));
+// The uniform of element `counter`: (2k + 1) / 2**24 for k the top 23 bits of its output, in
+// [2**-24, 1 - 2**-24] (exact in float32; never 0 or 1).
+inline float Uniform(uint64_t seed, uint64_t counter) {
+  const uint64_t bits = Mix64(seed + (counter + 1) * kGamma);
+  return static_cast<float>(static_cast<int32_t>(bits >> 40) | 1) * 0x1p-24f;
 }
 
-// x, or 0 where x is subnormal (XLA:CPU flushes subnormal results).
-inline float Flushed(float x) {
-  return std::fabs(x) < std::numeric_limits<float>::min() ? 0.0f : x;
+// tempjax's natural logarithm of a positive normal float32 x (no other input reaches it): x =
+// 2**e m with m in [sqrt(1/2), sqrt(2)), and with f = m - 1 (exact) and s = f / (2 + f), |s| <=
+// 0.172, log m = 2 atanh(s) = f - s (f - 2 s**2 P(s**2)) with P(z) = 1/3 + z/5 + z**2/7 + z**3/9,
+// the atanh series to s**9 (its remainder is below 2e-9 of the result), plus e log 2 in two parts
+// (Cody & Waite). No branches: loops calling it vectorise.
+inline float Log(float x) {
+  const uint32_t bits = BitCast<uint32_t>(x);
+  // e: the exponent that puts m into [sqrt(1/2), sqrt(2)) (0x3F3504F3: sqrt(1/2)).
+  const int32_t e = static_cast<int32_t>(bits - 0x3F3504F3u) >> 23;
+  const float m = BitCast<float>(bits - (static_cast<uint32_t>(e) << 23));
+  const float f = m - 1.0f;
+  const float s = f / (2.0f + f);
+  const float z = s * s;
+  const float p = ((z * (1.0f / 9.0f) + (1.0f / 7.0f)) * z + (1.0f / 5.0f)) * z + (1.0f / 3.0f);
+  const float exponent = static_cast<float>(e);
+  constexpr float kLog2High = 0.693359375f, kLog2Low = -2.12194440e-4f;  // high part: 9 bits
+  return exponent * kLog2High + (f - (s * (f - 2.0f * z * p) - exponent * kLog2Low));
 }
 
 // The power of two that brings a map's largest roulette weight into [1, 2) ([2, 4) at the top
@@ -679,31 +678,27 @@ inline float WeightScale(float largest) {
   return BitCast<float>((254u - std::clamp(exponent, 1u, 253u)) << 23);
 }
 
-// The Monte-Carlo key of tempjax.strategies._perturbed: (weight x scale) / E, with the roulette
-// weight value - lowest + eps of a finite value (lowest: the smallest finite value of its
-// segment), +inf for +inf, 0 for -inf and NaN, and E = -log(u) for the uniform u in [tiny, 1)
-// of jax.random.uniform that `bits` give.
-inline float MonteCarloKey(float value, float lowest, float scale, float eps, uint32_t bits) {
+// The Monte-Carlo key of tempjax.strategies._perturbed_jax: (weight x scale) / E, with the
+// roulette weight value - lowest + eps of a finite value (lowest: the smallest finite value of
+// its segment), +inf for +inf, 0 for -inf and NaN, and E = -log(u) ~ Exp(1) for the uniform u.
+inline float MonteCarloKey(float value, float lowest, float scale, float eps, float uniform) {
   const float infinity = std::numeric_limits<float>::infinity();
   const float finite_weight = (value - lowest) + eps;
   const float weight = std::fabs(value) < infinity ? finite_weight
                                                    : (value == infinity ? infinity : 0.0f);
-  const float tiny = std::numeric_limits<float>::min();
-  const float uniform = std::max(tiny, (BitCast<float>((bits >> 9) | 0x3F800000u) - 1.0f) + tiny);
-  return Flushed(Flushed(weight * scale) / -Log(uniform));
+  return (weight * scale) / -Log(uniform);
 }
 
-// keys[i] = MonteCarloKey(values[i], lowest, scale, eps, bits of noise element counter + i) for
-// i in [0, size), with (lowest, scale) = parameters(i) (a loop of its own, so that it
+// keys[i] = MonteCarloKey(values[i], lowest, scale, eps, uniform of noise element counter + i)
+// for i in [0, size), with (lowest, scale) = parameters(i) (a loop of its own, so that it
 // vectorises).
 template <typename Parameters>
-void MonteCarloRange(const float* __restrict values, int64_t size, float eps,
-                     const uint32_t* schedule, uint64_t counter, const Parameters& parameters,
-                     float* __restrict keys) {
-  const uint32_t words[3] = {schedule[0], schedule[1], schedule[2]};
+void MonteCarloRange(const float* __restrict values, int64_t size, float eps, uint64_t seed,
+                     uint64_t counter, const Parameters& parameters, float* __restrict keys) {
   for (int64_t i = 0; i < size; ++i) {
     const auto [lowest, scale] = parameters(i);
-    keys[i] = MonteCarloKey(values[i], lowest, scale, eps, ThreefryBits(words, counter + i));
+    keys[i] = MonteCarloKey(values[i], lowest, scale, eps,
+                            Uniform(seed, counter + static_cast<uint64_t>(i)));
   }
 }
 
@@ -727,27 +722,27 @@ std::pair<float, float> FiniteRange(const float* values, int64_t size) {
   return {*std::min_element(low, low + kLanes), *std::max_element(high, high + kLanes)};
 }
 
-// The Monte-Carlo keys of tempjax.strategies._perturbed: values [N] float32 in segments
-// (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep) and a threefry2x32 key [2]
-// uint32 -> keys [N] float32, MonteCarloKey() of every value with its segment's lowest finite
-// value and WeightScale() of its largest weight. Feature i is column i % width of row i / width,
-// and its noise is element row * noise_width + column of jax.random.bits(key): the noise is drawn
-// for rows of noise_width >= width. A feature outside every segment (never kept) gets any key.
+// The Monte-Carlo keys of tempjax.strategies._perturbed_jax: values [N] float32 in segments
+// (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep) and a random key's data [K]
+// uint32 (jax.random.key_data) -> keys [N] float32, MonteCarloKey() of every value with its
+// segment's lowest finite value and WeightScale() of its largest weight. Feature i is column
+// i % width of row i / width, and its noise is element row * noise_width + column of the key's
+// stream: the noise is drawn for rows of noise_width >= width, so that padding a row never
+// changes a feature's draw. A feature outside every segment (never kept) gets any key.
 ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
                           ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
                           ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::U32> key,
                           int64_t width, int64_t noise_width, float eps,
                           ffi::ResultBuffer<ffi::F32> keys) {
   const int64_t count = values.element_count(), segments = sizes.element_count();
-  if (segment.element_count() != count || listed.element_count() != 1 ||
-      key.element_count() != 2 || width < 1 || noise_width < width || count % width != 0)
+  if (static_cast<int64_t>(segment.element_count()) != count || listed.element_count() != 1 ||
+      key.element_count() == 0 || width < 1 || noise_width < width || count % width != 0)
     return ffi::Error::InvalidArgument("monte_carlo_keys: values and segment [R * width], sizes "
-                                       "[S], listed [], key [2], noise_width >= width >= 1");
+                                       "[S], listed [], key [K >= 1], noise_width >= width >= 1");
   const float* value = values.typed_data();
   const int32_t* id = segment.typed_data();
   float* out = keys->typed_data();
-  const uint32_t k0 = key.typed_data()[0], k1 = key.typed_data()[1];
-  const uint32_t schedule[3] = {k0, k1, k0 ^ k1 ^ 0x1BD11BDAu};
+  const uint64_t seed = KeySeed(key.typed_data(), static_cast<int64_t>(key.element_count()));
   // The noise element of feature i: its row's noise starts at row * noise_width.
   auto counter = [&](int64_t i) {
     return static_cast<uint64_t>(i + i / width * (noise_width - width));
@@ -772,7 +767,7 @@ ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
           const int32_t s = std::clamp(id[begin + i], 0, static_cast<int32_t>(segments) - 1);
           return std::pair{lowest[s], scale[s]};
         };
-        MonteCarloRange(value + begin, stop - begin, eps, schedule, counter(begin), parameters,
+        MonteCarloRange(value + begin, stop - begin, eps, seed, counter(begin), parameters,
                         out + begin);
       }
     });
@@ -790,7 +785,7 @@ ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
       const auto parameters = [lowest = lowest, scale = WeightScale((highest - lowest) + eps)](
                                   int64_t) { return std::pair{lowest, scale}; };
       // A listed segment lies within one row (its ids are row * groups + group).
-      MonteCarloRange(value + first, size, eps, schedule, counter(first), parameters,
+      MonteCarloRange(value + first, size, eps, seed, counter(first), parameters,
                       out + first);
     }
   });
@@ -857,3 +852,84 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_vote, Vote,
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
+
+// -- the Python extension module ---------------------------------------------------------------
+// `targets`: {FFI target name: capsule of its handler} (for jax.ffi.register_ffi_target);
+// `variant`: the instruction set this module was built for; `cpu_variants()`: the variants this
+// CPU runs, best first (the baseline module is imported first to ask).
+#ifndef TEMPJAX_MODULE
+#error "build with -DTEMPJAX_MODULE=<module name> -DTEMPJAX_VARIANT=<variant> (setup.py does)"
+#endif
+#define TEMPJAX_STRING_(x) #x
+#define TEMPJAX_STRING(x) TEMPJAX_STRING_(x)
+#define TEMPJAX_INIT_(name) PyInit_##name
+#define TEMPJAX_INIT(name) TEMPJAX_INIT_(name)
+
+namespace {
+
+PyObject* CpuVariants(PyObject*, PyObject*) {
+  PyObject* variants = PyList_New(0);
+  if (!variants) return nullptr;
+#if defined(__x86_64__) && ((defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 12) || \
+                            (defined(__clang__) && __clang_major__ >= 18))
+  __builtin_cpu_init();
+  // Also checks that the operating system saves the vector registers (XGETBV).
+  const bool v3 = __builtin_cpu_supports("x86-64-v3");
+  const bool v4 = v3 && __builtin_cpu_supports("x86-64-v4");
+  for (const char* name : {v4 ? "x86-64-v4" : nullptr, v3 ? "x86-64-v3" : nullptr}) {
+    if (!name) continue;
+    PyObject* item = PyUnicode_FromString(name);
+    if (!item || PyList_Append(variants, item) < 0) {
+      Py_XDECREF(item);
+      Py_DECREF(variants);
+      return nullptr;
+    }
+    Py_DECREF(item);
+  }
+#endif
+  return variants;
+}
+
+PyMethodDef kMethods[] = {
+    {"cpu_variants", CpuVariants, METH_NOARGS,
+     "The instruction-set variants of the kernels this CPU runs, best first (x86-64-v4, "
+     "x86-64-v3); the baseline always runs."},
+    {nullptr, nullptr, 0, nullptr}};
+
+PyModuleDef kModule = {PyModuleDef_HEAD_INIT, TEMPJAX_STRING(TEMPJAX_MODULE),
+                       "tempjax's C++ CPU kernels (XLA FFI handlers).", -1, kMethods,
+                       nullptr, nullptr, nullptr, nullptr};
+
+int AddTarget(PyObject* targets, const char* name, void* handler) {
+  PyObject* capsule = PyCapsule_New(handler, nullptr, nullptr);
+  if (!capsule) return -1;
+  const int status = PyDict_SetItemString(targets, name, capsule);
+  Py_DECREF(capsule);
+  return status;
+}
+
+}  // namespace
+
+PyMODINIT_FUNC TEMPJAX_INIT(TEMPJAX_MODULE)(void) {
+  PyObject* module = PyModule_Create(&kModule);
+  if (!module) return nullptr;
+  PyObject* targets = PyDict_New();
+  const bool ok =
+      targets && AddTarget(targets, "tempjax_weighted_by_group",
+                           reinterpret_cast<void*>(&tempjax_weighted_by_group)) == 0 &&
+      AddTarget(targets, "tempjax_vote", reinterpret_cast<void*>(&tempjax_vote)) == 0 &&
+      AddTarget(targets, "tempjax_keep", reinterpret_cast<void*>(&tempjax_keep)) == 0 &&
+      AddTarget(targets, "tempjax_keep_f32", reinterpret_cast<void*>(&tempjax_keep_f32)) == 0 &&
+      AddTarget(targets, "tempjax_segment_sizes",
+                reinterpret_cast<void*>(&tempjax_segment_sizes)) == 0 &&
+      AddTarget(targets, "tempjax_monte_carlo_keys",
+                reinterpret_cast<void*>(&tempjax_monte_carlo_keys)) == 0 &&
+      PyModule_AddObject(module, "targets", targets) == 0;
+  if (!ok ||
+      PyModule_AddStringConstant(module, "variant", TEMPJAX_STRING(TEMPJAX_VARIANT)) < 0) {
+    if (!ok) Py_XDECREF(targets);
+    Py_DECREF(module);
+    return nullptr;
+  }
+  return module;
+}
