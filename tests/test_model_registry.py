@@ -129,9 +129,11 @@ def test_a_new_model_file_joins_the_library_the_command_line_and_the_contract(tm
                                    np.random.default_rng(0).integers(-1, 2, (12, 8)),
                                    np.arange(12) % 3)
     history.save(tmp_path / "history.npz")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])]),
-        "PYTHONDONTWRITEBYTECODE": "1"}
+    # The nested pytest is a run of its own, not one more worker of this one (pytest-xdist).
+    env = {key: value for key, value in os.environ.items()
+           if not key.startswith(("PYTEST_XDIST", "PYTEST_CURRENT_TEST"))}
+    env.update(PYTHONPATH=os.pathsep.join([str(tmp_path), *filter(None, [env.get("PYTHONPATH")])]),
+               PYTHONDONTWRITEBYTECODE="1")
 
     def run(*argv):
         # From tmp_path, so that the copy, not the checkout, is the package on the path.
