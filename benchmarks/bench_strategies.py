@@ -12,7 +12,7 @@ features); n = 100 (half a map), p = 0.5. Per size:
   selection keeps; `lax.sort 3 keys`: one sort by (map, -score, index), the textbook way.
 - numpy: the same per-map selection vectorised: `np.lexsort` by (map, -score) (stable: ties by the
   index), the rank inside the map, `rank < n`; the quantile from the ascending order statistic
-  x_ceil(p (s - 1)) of each map; Monte-Carlo with the same exponential noise on the host.
+  x_ceil(p (s - 1)) of each map; Monte-Carlo with the kernel's exponential noise on the host.
 
 Results are checked against numpy's. Candidates of a size run interleaved (same background load);
 figures are medians.
@@ -64,6 +64,20 @@ def numpy_monte_carlo(scores, groups, n, exponential, eps=tj.strategies.DEFAULT_
     return numpy_n_best((scores - lowest[groups] + np.float32(eps)) / exponential, groups, n)
 
 
+def kernel_exponential(key, features: int) -> np.ndarray:
+    """The Exp(1) noise E the Monte-Carlo kernel that runs here (C++ on a CPU where built, else
+    pure JAX) draws from `key` for a row of `features`, as 1 / its keys of unit weights (scores 0
+    with eps 1: weight 1, scale 1), for numpy's Monte-Carlo."""
+    S = tj.strategies
+
+    def unit_keys(kernels, scores):
+        segments = S._segments(kernels, scores.shape, None, 1)
+        return kernels.perturbed(scores, key, segments, 1.0)
+
+    keys = jax.jit(lambda s: S._dispatch(unit_keys, s))(jnp.zeros((1, features), jnp.float32))
+    return (1.0 / np.asarray(keys, np.float64)).astype(np.float32)
+
+
 def run(sizes, repeats) -> list[Row]:
     rows = []
     S = tj.strategies
@@ -85,12 +99,7 @@ def run(sizes, repeats) -> list[Row]:
         top_kept = jax.jit(lambda s: lax.top_k(s, kept))
         sort = jax.jit(lambda s, g: lax.sort((g, -s, jnp.arange(len(s), dtype=jnp.int32)),
                                              num_keys=3))
-        # The exponential noise E = -log(u) the kernel draws for this shape, for numpy's
-        # Monte-Carlo (from XLA's logarithm, as the kernel's, so that the draws are equal).
-        width = tj._time.bucket(features)
-        uniform = jax.random.uniform(key, (1, width), jnp.float32,
-                                     minval=np.finfo(np.float32).tiny, maxval=1.0)
-        exponential = np.asarray(-jnp.log(uniform))[0, :features]
+        exponential = kernel_exponential(key, features)
 
         calls = {
             "n_best": lambda: S.n_best(scores, N, groups, maps),
@@ -112,10 +121,16 @@ def run(sizes, repeats) -> list[Row]:
                  for name, call in calls.items() if not name.startswith("numpy")}
         for ours, reference in (("n_best kernel", "numpy n_best"),
                                 ("n_best kernel, ties", "numpy n_best, ties"),
-                                ("quantile kernel", "numpy quantile"),
-                                ("monte_carlo kernel", "numpy monte_carlo")):
+                                ("quantile kernel", "numpy quantile")):
             np.testing.assert_array_equal(np.asarray(calls[ours]()), calls[reference](),
                                           err_msg=f"{ours} at {features} features")
+        # The noise recovered from the kernel's keys may be a float32 rounding off: a map's n-th
+        # and next draws may swap where their keys are that close.
+        drawn, expected = np.asarray(calls["monte_carlo kernel"]()), calls["numpy monte_carlo"]()
+        np.testing.assert_array_equal(np.bincount(groups[drawn], minlength=maps),
+                                      np.bincount(groups[expected], minlength=maps))
+        assert (drawn != expected).sum() <= 2 * max(1, features // 100_000), (
+            f"monte_carlo kernel at {features} features: {(drawn != expected).sum()} differ")
         seconds = time_interleaved(calls, repeats)
         top_k = median(seconds["lax.top_k k=n"])
         notes = {"maps": maps, "features_per_map": FEATURES_PER_MAP, "n": N, "p": P,

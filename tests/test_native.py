@@ -7,18 +7,19 @@ import os
 import platform
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
 import tempjax as tj
 from tempjax import _native, heading, strategies
 from tempjax.models import base, sliding
 
-from conftest import ROOT
 from test_strategies import cpp_uniforms
 
 needs_kernels = pytest.mark.skipif(not _native.available(),
@@ -27,9 +28,11 @@ needs_kernels = pytest.mark.skipif(not _native.available(),
 
 
 def _run(code: str, **environment):
+    """`code` in a fresh interpreter that imports the tempjax this process imported (run beside
+    its package)."""
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "TEMPJAX_NATIVE": "", **environment}
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=600)
+                          cwd=Path(tj.__file__).parents[1], timeout=600)
 
 
 # -- built by the install, loaded in the variant this CPU runs -------------------------------------
@@ -340,17 +343,27 @@ def test_kernels_run_under_vmap():
 
 @needs_kernels
 def test_one_call_chooses_its_kernels_once():
-    """A strategy's compiled code runs C++ kernels only (no radix-select loop, no threefry), and a
-    GPU's none."""
+    """A strategy's code compiled for the CPU runs the C++ kernels only, each once: no radix-select
+    loop, no pure-JAX noise."""
     scores = jnp.zeros((2, 1000), jnp.float32)
     groups = jnp.zeros(1000, jnp.int32)
     code = jax.jit(lambda s, g: strategies.monte_carlo(s, 5, jax.random.key(0), g, num_groups=10)
-                   ).trace(scores, groups).lower(lowering_platforms=("cpu",)).as_text()
+                   ).lower(scores, groups).compile().as_text()
     for target in ("tempjax_segment_sizes", "tempjax_monte_carlo_keys", "tempjax_keep_f32"):
-        assert code.count(target) == 1, target
-    assert "threefry" not in code and "while" not in code
+        assert code.count(f'"{target}"') == 1, target
+    assert "threefry" not in code and " while(" not in code
 
 
+def _lowering_keeps_one_platform() -> bool:
+    """Whether this jax lowers only the branch of `lax.platform_dependent` for the platform lowered
+    for (older ones lower all and leave the dead ones to XLA's constant folding)."""
+    function = partial(lax.platform_dependent, cpu=jnp.exp, default=jnp.log)
+    text = jax.jit(function).trace(1.0).lower(lowering_platforms=("cuda",)).as_text()
+    return "exponential" not in text
+
+
+@pytest.mark.skipif(not _lowering_keeps_one_platform(),
+                    reason="this jax lowers every platform's branch (XLA removes the others)")
 def test_code_lowered_for_a_gpu_has_no_cpu_kernel():
     """The C++ kernels exist only for the CPU: lowered for CUDA, the same functions are pure JAX."""
     scores = jnp.zeros((2, 1000), jnp.float32)

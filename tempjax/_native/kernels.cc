@@ -466,6 +466,22 @@ void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64
       _mm_storeu_si128(reinterpret_cast<__m128i*>(keep + i), _mm_maskz_mov_epi8(kept, ones));
     }
   }
+#else
+  if constexpr (!Indexed) {
+    // Where the keys at the threshold stop being taken: 16 keys at a time while a block's
+    // equal keys are all taken (counted in a loop the compiler vectorises), then one at a time;
+    // then one marking pass without a carried count (vectorised too).
+    int64_t stop = 0;
+    for (; stop + 16 <= size; stop += 16) {
+      int32_t block = 0;
+      for (int lane = 0; lane < 16; ++lane) block += keys[stop + lane] == threshold;
+      if (block >= left) break;
+      left -= block;
+    }
+    for (; left > 0; ++stop) left -= keys[stop] == threshold;
+    for (; i < size; ++i) keep[i] = keys[i] > threshold || (keys[i] == threshold && i < stop);
+    return;
+  }
 #endif
   for (; i < size; ++i) {
     const bool is_equal = keys[i] == threshold;
