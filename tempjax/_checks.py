@@ -1,8 +1,11 @@
-"""Host-side input validation: every error names the argument, the index and the value."""
+"""Input validation: every error names the argument, the index and the value. Concrete arrays are
+checked on the host; traced ones (inside compiled code) only for what their shapes tell."""
 from __future__ import annotations
 
 import numbers
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -137,8 +140,6 @@ def count(name: str, value) -> int:
 def is_concrete(*values) -> bool:
     """Whether none of `values` is traced (a jax tracer: inside jit, vmap, grad...), so that
     their contents can be checked on the host."""
-    import jax
-
     return not any(isinstance(value, jax.core.Tracer) for value in values)
 
 
@@ -190,8 +191,6 @@ def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
         raise ValueError(f"groups must have shape {expected} (the {of}), got "
                          f"{tuple(array.shape)}")
     if not concrete:
-        import jax.numpy as jnp
-
         if num_groups is None:
             if traced_count is None:
                 raise ValueError("inside compiled code give num_groups with groups")

@@ -250,6 +250,22 @@ void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int3
       count += __builtin_popcount(static_cast<unsigned>(inlier));
     }
     sum = _mm512_reduce_add_ps(sums16);
+#else
+    // 16 partial sums, so that the loop vectorises (a single float sum would not).
+    float lane_sums[16] = {0.0f};
+    int32_t lane_counts[16] = {0};
+    for (; k + 16 <= stop; k += 16)
+      for (int lane = 0; lane < 16; ++lane) {
+        const float value = dx[k + lane];
+        const uint8_t inlier = matched[k + lane] & (std::fabs(value - map_centre) < tolerance);
+        marked[k + lane] = inlier;
+        lane_sums[lane] += inlier ? value : 0.0f;
+        lane_counts[lane] += inlier;
+      }
+    for (int lane = 0; lane < 16; ++lane) {
+      sum += lane_sums[lane];
+      count += lane_counts[lane];
+    }
 #endif
     for (; k < stop; ++k) {
       const uint8_t inlier = matched[k] & (std::fabs(dx[k] - map_centre) < tolerance);
@@ -399,6 +415,12 @@ inline void MarkAtLeast(const uint32_t* keys, int64_t size, uint32_t bound, bool
   for (; i < size; ++i) keep[i] = keys[i] >= bound;
 }
 
+// keep[i] = keys[i] > bound for i in [0, size) (a loop the compiler vectorises).
+inline void MarkAbove(const uint32_t* keys, int64_t size, uint32_t bound, bool* keep) {
+  uint8_t* marked = reinterpret_cast<uint8_t*>(keep);
+  for (int64_t i = 0; i < size; ++i) marked[i] = keys[i] > bound;
+}
+
 // Where the `want` largest of keys[0..size) (want in [1, size)) start, fixed bit by bit from the
 // top: each bit costs one count of the keys at or above the candidate. Returns (bound, exact):
 // exact where exactly `want` keys are >= bound (for scattered keys that happens after about
@@ -469,8 +491,7 @@ void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64
 #else
   if constexpr (!Indexed) {
     // Where the keys at the threshold stop being taken: 16 keys at a time while a block's
-    // equal keys are all taken (counted in a loop the compiler vectorises), then one at a time;
-    // then one marking pass without a carried count (vectorised too).
+    // equal keys are all taken, then one at a time.
     int64_t stop = 0;
     for (; stop + 16 <= size; stop += 16) {
       int32_t block = 0;
@@ -479,7 +500,10 @@ void KeepLargest(const uint32_t* keys, const int64_t* index, int64_t size, int64
       left -= block;
     }
     for (; left > 0; ++stop) left -= keys[stop] == threshold;
-    for (; i < size; ++i) keep[i] = keys[i] > threshold || (keys[i] == threshold && i < stop);
+    // Kept: keys >= threshold before `stop`, keys > threshold from there (no branch per key:
+    // whether a key is above the threshold is not predictable).
+    MarkAtLeast(keys, stop, threshold, keep);
+    MarkAbove(keys + stop, size - stop, threshold, keep + stop);
     return;
   }
 #endif
