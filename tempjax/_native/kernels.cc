@@ -25,7 +25,7 @@
 #include <utility>
 #include <vector>
 
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 #if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512VL__) && defined(__BMI2__)
@@ -93,8 +93,23 @@ float WeightedRow(const float* weights, const int8_t* states, int64_t steps) {
                            _mm512_loadu_ps(weights + step + 16), high);
   }
   total = _mm512_reduce_add_ps(_mm512_add_ps(low, high));
+#elif defined(__AVX2__) && defined(__FMA__)
+  // 16 states at a time in two 8-lane sums (a compiler vectorises the loop below 4 lanes wide).
+  __m256 low = _mm256_setzero_ps(), high = _mm256_setzero_ps();
+  for (; step + 16 <= steps; step += 16) {
+    const __m128i bytes = _mm_loadu_si128(reinterpret_cast<const __m128i*>(states + step));
+    low = _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(bytes)),
+                          _mm256_loadu_ps(weights + step), low);
+    high = _mm256_fmadd_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_srli_si128(bytes, 8))),
+                           _mm256_loadu_ps(weights + step + 8), high);
+  }
+  const __m256 both = _mm256_add_ps(low, high);
+  __m128 four = _mm_add_ps(_mm256_castps256_ps128(both), _mm256_extractf128_ps(both, 1));
+  four = _mm_add_ps(four, _mm_movehl_ps(four, four));
+  total = _mm_cvtss_f32(_mm_add_ss(four, _mm_movehdup_ps(four)));
 #endif
-  // Without AVX-512, and for what it left: independent partial sums, which compilers vectorise.
+  // Without AVX-512 or AVX2, and for what they left: independent partial sums, which compilers
+  // vectorise.
   float partial[16] = {0.0f};
   for (; step + 16 <= steps; step += 16)
     for (int lane = 0; lane < 16; ++lane)
