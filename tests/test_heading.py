@@ -161,3 +161,17 @@ def test_bad_input_is_a_clear_error():
         H.label_matches(np.zeros((1, 2)), np.ones((1, 2), bool))
     with pytest.raises(ValueError, match="per-map shape"):
         H.label_matches(np.zeros((2, 2)), np.ones((2, 2), bool), expected=[1.0, 2.0, 3.0])
+
+
+def test_traced_input_is_checked_for_its_shapes():
+    """Inside compiled code the same checks as on the host, as far as shapes tell."""
+    dx = jnp.zeros(4, jnp.float32)
+    with pytest.raises(ValueError, match=r"groups must have shape \(4,\)"):
+        jax.jit(lambda d, g: H.histogram_vote(d, groups=g, num_groups=2))(
+            dx, jnp.zeros(3, jnp.int32))
+    with pytest.raises(ValueError, match="inside compiled code give num_groups"):
+        jax.jit(lambda d, g: H.histogram_vote(d, groups=g))(dx, jnp.zeros(4, jnp.int32))
+    with pytest.raises(ValueError, match="mask must have shape"):
+        jax.jit(lambda d, m: H.histogram_vote(d, m))(dx, jnp.ones(3, bool))
+    with pytest.raises(ValueError, match="at least 1 dimension"):
+        jax.jit(lambda d: H.histogram_vote(d))(jnp.float32(1.0))

@@ -433,3 +433,17 @@ def test_bad_input_is_a_clear_error():
         S.monte_carlo(good, 1, 0)
     with pytest.raises(ValueError, match="leading shape"):
         S.n_best(np.stack([good, good]), [1, 2, 3])
+
+
+def test_traced_input_is_checked_for_its_shapes():
+    """Inside compiled code the same checks as on the host, as far as shapes tell."""
+    good = jnp.array([0.5, 0.2, 1.0], jnp.float32)
+    with pytest.raises(ValueError, match=r"groups must have shape \(3,\)"):
+        jax.jit(lambda s, g: S.n_best(s, 1, g))(good, jnp.zeros(2, jnp.int32))
+    with pytest.raises(ValueError, match="at least 1 dimension"):
+        jax.jit(lambda s: S.quantile(s, 0.5))(jnp.float32(1.0))
+    with pytest.raises(ValueError, match="num_groups must be None or 1 without groups"):
+        jax.jit(lambda s: S.n_best(s, 1, num_groups=3))(good)
+    # Concrete groups of traced scores are checked in full.
+    with pytest.raises(ValueError, match=r"groups\[2\] = 5 is outside \[0, 3\)"):
+        jax.jit(lambda s: S.n_best(s, 1, np.array([0, 1, 5]), num_groups=3))(good)
