@@ -24,13 +24,14 @@ from setuptools.command.build_ext import build_ext
 SOURCE = "tempjax/_native/kernels.cc"
 PACKAGE = "tempjax._native"
 
-# (module, variant, flags). The baseline names its target explicitly: some compilers default
-# to a newer one, and the baseline module is the one imported on every CPU.
+# (module, variant, flags), the longest to compile first (the variants compile in parallel).
+# The baseline names its target explicitly: some compilers default to a newer one, and the
+# baseline module is the one imported on every CPU.
 X86_64_VARIANTS = (
-    ("_kernels", "x86-64", ["-march=x86-64", "-mtune=generic"]),
-    ("_kernels_v3", "x86-64-v3", ["-march=x86-64-v3", "-mtune=generic"]),
     ("_kernels_v4", "x86-64-v4", ["-march=x86-64-v4", "-mtune=generic",
                                   "-mprefer-vector-width=512"]),
+    ("_kernels_v3", "x86-64-v3", ["-march=x86-64-v3", "-mtune=generic"]),
+    ("_kernels", "x86-64", ["-march=x86-64", "-mtune=generic"]),
 )
 # No floating-point traps (lets the compiler vectorise conditional float code); no debug
 # information.
