@@ -5,16 +5,15 @@ import importlib
 import importlib.util
 import os
 import platform
+import shutil
 import subprocess
 import sys
-from functools import partial
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax import lax
 
 import tempjax as tj
 from tempjax import _native, heading, strategies
@@ -25,6 +24,15 @@ from test_strategies import cpp_uniforms
 needs_kernels = pytest.mark.skipif(not _native.available(),
                                    reason="the C++ kernels are not loaded (TEMPJAX_NATIVE=0, or "
                                           "not built)")
+# Where a C++ compiler is on PATH the install must have built the kernels: these tests then fail
+# on a build that silently left them out. Without one, tempjax runs without them by design.
+_INSTALLED_WITHOUT_COMPILER = (
+    importlib.util.find_spec("tempjax._native._kernels") is None
+    and not any(map(shutil.which, (os.environ.get("CXX") or "c++", "g++", "clang++"))))
+needs_build = pytest.mark.skipif(
+    _native.switched_off() or _INSTALLED_WITHOUT_COMPILER,
+    reason="TEMPJAX_NATIVE=0" if _native.switched_off() else
+    "tempjax was installed without a C++ compiler on PATH (no kernels built)")
 
 
 def _run(code: str, **environment):
@@ -37,7 +45,7 @@ def _run(code: str, **environment):
 
 # -- built by the install, loaded in the variant this CPU runs -------------------------------------
 
-@pytest.mark.skipif(_native.switched_off(), reason="TEMPJAX_NATIVE=0")
+@needs_build
 def test_the_extension_is_built_into_the_package_and_loaded():
     assert _native.available(), "the C++ kernels were not built when tempjax was installed"
     package = Path(_native.__file__).parent
@@ -61,7 +69,7 @@ for name in ("system", "posix_spawn", "posix_spawnp", "fork", "execv", "execve",
 """
 
 
-@pytest.mark.skipif(_native.switched_off(), reason="TEMPJAX_NATIVE=0")
+@needs_build
 def test_the_kernels_load_without_a_compiler_and_start_no_process():
     code = _NO_PROCESSES + (
         "import numpy as np, jax, tempjax as tj\n"
@@ -86,7 +94,7 @@ _LEVEL_FLAGS = {
 }
 
 
-@pytest.mark.skipif(_native.switched_off(), reason="TEMPJAX_NATIVE=0")
+@needs_build
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64")
                     or not Path("/proc/cpuinfo").is_file(),
                     reason="checks x86-64 levels against Linux's /proc/cpuinfo")
@@ -354,16 +362,6 @@ def test_one_call_chooses_its_kernels_once():
     assert "threefry" not in code and " while(" not in code
 
 
-def _lowering_keeps_one_platform() -> bool:
-    """Whether this jax lowers only the branch of `lax.platform_dependent` for the platform lowered
-    for (older ones lower all and leave the dead ones to XLA's constant folding)."""
-    function = partial(lax.platform_dependent, cpu=jnp.exp, default=jnp.log)
-    text = jax.jit(function).trace(1.0).lower(lowering_platforms=("cuda",)).as_text()
-    return "exponential" not in text
-
-
-@pytest.mark.skipif(not _lowering_keeps_one_platform(),
-                    reason="this jax lowers every platform's branch (XLA removes the others)")
 def test_code_lowered_for_a_gpu_has_no_cpu_kernel():
     """The C++ kernels exist only for the CPU: lowered for CUDA, the same functions are pure JAX."""
     scores = jnp.zeros((2, 1000), jnp.float32)
