@@ -63,7 +63,7 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
     (default: all); dx may be anything (NaN) where masked out.
     """
     settings = VoteSettings(bins, bin_width, tolerance, min_inliers).checked()
-    traced = not (_concrete(dx) and _concrete(mask) and _concrete(groups))
+    traced = not _checks.is_concrete(dx, mask, groups)
     dx, mask = checked_matches(dx, mask)
     rows = map_rows(dx.shape, groups, num_groups)
     if traced:
@@ -214,20 +214,17 @@ def match_states(mask, correct) -> jax.Array:
 
 # -- validation ---------------------------------------------------------------------------------
 
-_concrete = _checks.is_concrete
-
-
 def checked_matches(dx, mask):
     """(dx float32, mask bool) checked on the host where concrete (then numpy arrays), for their
     shapes where traced."""
     dx = _checks.features_last("dx", dx, "matches")
     if mask is None:
-        mask = np.ones(dx.shape, bool) if _concrete(dx) else jnp.ones(dx.shape, bool)
-    elif _concrete(mask):
+        mask = (np.ones if _checks.is_concrete(dx) else jnp.ones)(dx.shape, bool)
+    elif _checks.is_concrete(mask):
         mask = _checks.as_mask("mask", mask, tuple(dx.shape))
     elif tuple(mask.shape) != tuple(dx.shape):
         raise ValueError(f"mask must have shape {tuple(dx.shape)}, got {tuple(mask.shape)}")
-    if _concrete(dx, mask):
+    if _checks.is_concrete(dx, mask):
         _checks.check_finite("dx", dx, where=mask)
         return np.asarray(dx, np.float32), np.asarray(mask, bool)
     return jnp.asarray(dx, jnp.float32), jnp.asarray(mask).astype(bool)
@@ -242,7 +239,7 @@ def map_rows(shape, groups, num_groups) -> Rows:
 
 def _expected(expected, rows: Rows, shape):
     """The true shift per map, broadcast to the per-map shape of matches of `shape`."""
-    if _concrete(expected):
+    if _checks.is_concrete(expected):
         expected = _checks.as_numeric("expected", expected)
         _checks.check_finite("expected", expected)
     per_map = rows.maps_shape(shape)

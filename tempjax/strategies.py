@@ -274,7 +274,7 @@ class Strategy:
     def select(self, scores, groups=None, num_groups=None, key=None) -> jax.Array:
         """The mask of the shape of `scores` [..., F] (groups and num_groups as in `n_best`)."""
         if key is None:
-            if not _concrete(self.code) or np.asarray(self.code).ndim or self.kind == (
+            if not _checks.is_concrete(self.code) or np.asarray(self.code).ndim or self.kind == (
                     "monte_carlo"):
                 raise ValueError("the monte_carlo strategy needs a random key")
             key = jax.random.key(0)  # drawn from only by monte_carlo
@@ -294,7 +294,7 @@ class Strategy:
         return f"{kind}(p={value:g})" if kind == "quantile" else f"{kind}(n={value:.0f})"
 
     def __repr__(self) -> str:
-        if np.ndim(self.code) or not _concrete(self.code):
+        if np.ndim(self.code) or not _checks.is_concrete(self.code):
             return f"Strategy(code={self.code!r}, parameter={self.parameter!r})"
         return f"Strategy({self.label})"
 
@@ -580,9 +580,6 @@ _CPP_KERNELS = _Kernels(_native.segment_sizes, _perturbed_cpp, _keep_cpp)
 
 # -- validation ---------------------------------------------------------------------------------
 
-_concrete = _checks.is_concrete
-
-
 class _Batch(NamedTuple):
     """Scores as rows [R, F'] for the kernels, with their groups [F'] or [R, F'] (None: one map per
     row) and static num_groups. Concrete inputs are checked and padded to shape buckets (padding
@@ -609,7 +606,7 @@ class _Batch(NamedTuple):
         # Inside compiled code the largest id is unknown: every feature could be its own map.
         group_array, count = _checks.group_ids(groups, shape, num_groups, batched=True,
                                                of="scores", traced_count=width)
-        if not _concrete(array, group_array):
+        if not _checks.is_concrete(array, group_array):
             rows = jnp.asarray(array).reshape(-1, width)
             if group_array is not None:
                 group_array = jnp.asarray(group_array)
@@ -639,7 +636,7 @@ class _Batch(NamedTuple):
 
 
 def _count_parameter(name: str, value, leading) -> jax.Array:
-    if _concrete(value):
+    if _checks.is_concrete(value):
         array = np.asarray(value)
         if array.dtype == np.bool_ or not (np.issubdtype(array.dtype, np.integer) or (
                 np.issubdtype(array.dtype, np.floating) and np.all(array == np.round(array)))):
@@ -654,7 +651,7 @@ def _count_parameter(name: str, value, leading) -> jax.Array:
 
 
 def _probability_parameter(name: str, value, leading) -> jax.Array:
-    if _concrete(value):
+    if _checks.is_concrete(value):
         if isinstance(value, numbers.Real):
             value = _checks.probability(name, value)
         array = _checks.as_numeric(name, value).astype(np.float64)
@@ -679,6 +676,6 @@ def _broadcast_parameter(name: str, value: jax.Array, leading) -> jax.Array:
 
 
 def _random_key(key):
-    if _concrete(key) and not isinstance(key, jax.Array):
+    if _checks.is_concrete(key) and not isinstance(key, jax.Array):
         raise TypeError(f"key must be a jax.random key (jax.random.key(seed)), got {key!r}")
     return key
