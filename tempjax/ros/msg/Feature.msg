@@ -1,0 +1,9 @@
+float32 x
+float32 y
+float32 size
+float32 angle
+float32 response
+int32 octave
+int32 class_id
+float32[] descriptor
+float32 rating

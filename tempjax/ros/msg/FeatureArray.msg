@@ -1,0 +1,4 @@
+Header header
+float32 distance
+string id 
+stroll_bearnav/Feature[] feature
