@@ -1,0 +1,344 @@
+"""Perpetua (Saavedra-Ruiz et al., IROS 2025): a feature that comes and goes, batched over features.
+
+Each feature has a mixture of persistence filters (will the present feature disappear?) and a
+mixture of emergence filters (will the absent one reappear?). Every pair (emergence component i,
+persistence component j), weighted tau_e[i] + tau_p[j], is simulated forward from the latest
+observation: while in persistence, a belief at or below `delta_low` starts a fresh emergence
+filter; while in emergence, a belief at or above `delta_high` starts a fresh persistence filter.
+Times are refined `num_steps`-fold between the points simulated, and the belief of the
+highest-weight pair is the prediction.
+
+An observation at t first replays that switching at L + k (t - L) / num_steps, k = 0..num_steps
+(L: the previous observation), with the pairs built once from the state before it; a switch
+re-initialises the mixture it enters at that time with weights (1 - eps) tau + eps pi (pi: the
+prior's weights). Then both mixtures take the observation (the emergence mixture once started).
+The arithmetic is the original's, in float32 (see `_mixture_filter`).
+
+predict simulates each query time on its own path from L (a function of the state and that
+time); `chained=True` simulates the query times as one path in the order given, as the original
+does, so that a prediction then depends on the earlier query times of the same call.
+"""
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import _checks
+from . import _mixture_filter as mixture
+from ._mixture_filter import FilterState, Prior
+from ._survival import SurvivalPrior, as_prior, exponential_prior
+from .base import Kernel, TemporalModel, make_model
+from .persistence import _check_time_order, _parameter, _probability
+from .registry import ModelSpec, Option, flag, integer, number, number_or_numbers, register
+
+__all__ = ["perpetua"]
+
+
+class PerpetuaStats(NamedTuple):
+    """Perpetua's state, every array [F, ...] float32 unless said (times: offsets).
+
+    persistence, emergence: the two mixtures (FilterState; the emergence mixture starts at +inf,
+    inactive). persistence_prior, emergence_prior: Prior [F, K]. persistence_pi, emergence_pi
+    [F, K]: the priors' own weights (restored in part at every switch). mode [F] int32: 1 while
+    persistence is active, 0 emergence. switches [F] int32: persistence phases begun (from 1).
+    latest [F]: time of the latest observation (NaN before the feature starts). p_miss, p_false,
+    delta_low, delta_high, eps [F].
+    """
+
+    persistence: FilterState
+    emergence: FilterState
+    persistence_prior: Prior
+    emergence_prior: Prior
+    persistence_pi: jax.Array
+    emergence_pi: jax.Array
+    mode: jax.Array
+    switches: jax.Array
+    latest: jax.Array
+    p_miss: jax.Array
+    p_false: jax.Array
+    delta_low: jax.Array
+    delta_high: jax.Array
+    eps: jax.Array
+
+
+class Families(NamedTuple):
+    persistence: str
+    emergence: str
+
+
+def refine(points, num_steps: int):
+    """The original's interpolation: `num_steps` equally spaced points (float32 linspace, end
+    excluded) from each of points[..., n] to the next, then the last: [..., (n - 1) num_steps + 1]."""
+    fraction = jnp.arange(num_steps, dtype=jnp.float32) / jnp.float32(num_steps)
+    starts, stops = points[..., :-1, None], points[..., 1:, None]
+    between = starts * (1 - fraction) + stops * fraction
+    return jnp.concatenate([between.reshape(points.shape[:-1] + (-1,)), points[..., -1:]], axis=-1)
+
+
+def pair_weights(stats: PerpetuaStats):
+    """Normalised weights [F, P] of the pairs c = i K_p + j: tau_e[i] + tau_p[j]."""
+    tau_e = jnp.exp(mixture.log_weights(stats.emergence))
+    tau_p = jnp.exp(mixture.log_weights(stats.persistence))
+    weights = (tau_e[:, :, None] + tau_p[:, None, :]).reshape(len(tau_e), -1)
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def simulate(stats: PerpetuaStats, families: Families, times):
+    """Switching of every pair along times [F, B, S] (B paths of S sub-steps from each feature's
+    latest observation): (belief, mode) [S, F, B, P] of each pair at each sub-step."""
+    num_persistence = stats.persistence_pi.shape[1]
+    pairs = stats.persistence_pi.shape[1] * stats.emergence_pi.shape[1]
+    emergence_of = np.arange(pairs) // num_persistence
+    persistence_of = np.arange(pairs) % num_persistence
+    e_first = stats.emergence_prior.first[:, None, emergence_of]     # [F, 1, P]
+    e_second = stats.emergence_prior.second[:, None, emergence_of]
+    p_first = stats.persistence_prior.first[:, None, persistence_of]
+    p_second = stats.persistence_prior.second[:, None, persistence_of]
+    e_started = mixture.fresh_belief(families.emergence, 0.0, e_first, e_second, True)
+    p_started = mixture.fresh_belief(families.persistence, 0.0, p_first, p_second, False)
+    low, high = stats.delta_low[:, None, None], stats.delta_high[:, None, None]
+
+    def step(carry, now):
+        mode, e_since, p_since = carry  # e_since, p_since: NaN while the data filter holds
+        e_data = mixture.component_beliefs(stats.emergence, stats.emergence_prior,
+                                           families.emergence, now, True)
+        p_data = mixture.component_beliefs(stats.persistence, stats.persistence_prior,
+                                           families.persistence, now, False)
+        e_data = jnp.moveaxis(e_data[:, emergence_of], 1, -1)           # [F, B, P]
+        p_data = jnp.moveaxis(p_data[:, persistence_of], 1, -1)
+        e_fresh = mixture.fresh_belief(families.emergence, now[..., None] - e_since, e_first,
+                                       e_second, True)
+        p_fresh = mixture.fresh_belief(families.persistence, now[..., None] - p_since, p_first,
+                                       p_second, False)
+        e_belief = jnp.where(jnp.isnan(e_since), e_data, e_fresh)
+        p_belief = jnp.where(jnp.isnan(p_since), p_data, p_fresh)
+        vanished = (mode == 1) & (p_belief <= low)
+        e_belief = jnp.where(vanished, e_started, e_belief)
+        e_since = jnp.where(vanished, now[..., None], e_since)
+        mode = jnp.where(vanished, 0, mode)
+        appeared = (mode == 0) & (e_belief >= high)
+        p_belief = jnp.where(appeared, p_started, p_belief)
+        p_since = jnp.where(appeared, now[..., None], p_since)
+        mode = jnp.where(appeared, 1, mode)
+        return (mode, e_since, p_since), (jnp.where(mode == 1, p_belief, e_belief), mode)
+
+    shape = times.shape[:2] + (pairs,)
+    never = jnp.full(shape, jnp.nan, jnp.float32)
+    initial = (jnp.broadcast_to(stats.mode[:, None, None], shape), never, never)
+    _, (belief, mode) = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0))
+    return belief, mode
+
+
+def query_paths(latest, offsets, num_steps: int, chained: bool):
+    """Sub-step times [F, B, S] and the sub-step of each query [Q] for query offsets [F, Q]:
+    one path per query (B = Q), or one path through all of them (B = 1)."""
+    offsets = jnp.maximum(offsets, latest[:, None])
+    if chained:
+        points = jnp.concatenate([latest[:, None], offsets], axis=1)[:, None, :]
+    else:
+        points = jnp.stack([jnp.broadcast_to(latest[:, None], offsets.shape), offsets], axis=-1)
+    outer = refine(points, num_steps)
+    inner = refine(jnp.concatenate([points[..., :1], outer], axis=-1), num_steps)
+    if not chained:
+        return inner, np.full(offsets.shape[1], inner.shape[-1] - 1)
+    queries = offsets.shape[1]
+    at = (np.arange(1, queries) * num_steps + 1) * num_steps
+    return inner, np.append(at, inner.shape[-1] - 1)
+
+
+def predict_pairs(stats: PerpetuaStats, families: Families, offsets, num_steps: int,
+                  chained: bool):
+    """(belief, mode) [F, Q, P] of every pair at offsets [F, Q], and the pair weights [F, P]."""
+    paths, at = query_paths(stats.latest, offsets, num_steps, chained)
+    belief, mode = simulate(stats, families, paths)
+    if chained:
+        belief, mode = belief[at, :, 0], mode[at, :, 0]                 # [Q, F, P]
+    else:
+        belief, mode = belief[-1], mode[-1]                             # [F, Q, P]
+        belief, mode = jnp.moveaxis(belief, 1, 0), jnp.moveaxis(mode, 1, 0)
+    return jnp.moveaxis(belief, 0, 1), jnp.moveaxis(mode, 0, 1), pair_weights(stats)
+
+
+def best(belief, weights):
+    """The belief of the highest-weight pair (first on ties): [F, Q] of belief [F, Q, P]."""
+    return jnp.take_along_axis(belief, jnp.argmax(weights, axis=1)[:, None, None], axis=2)[..., 0]
+
+
+def _restart(state: FilterState, at, pi, where) -> FilterState:
+    restarted = mixture.fresh_filter(at, pi)
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(where.reshape(where.shape + (1,) * (a.ndim - 1)), a, b),
+        restarted, state)
+
+
+def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, time,
+            valid) -> PerpetuaStats:
+    """Fold one observation per feature (detected [F] bool at `time` [F], where `valid`)."""
+    begin = valid & jnp.isnan(stats.latest)
+    persistence = stats.persistence._replace(
+        start=jnp.where(begin, time, stats.persistence.start),
+        latest=jnp.where(begin, time, stats.persistence.latest))
+    stats = stats._replace(persistence=persistence,
+                           latest=jnp.where(begin, time, stats.latest))
+    latest = jnp.where(valid, stats.latest, time)  # keeps invalid rows finite
+    checkpoints = refine(jnp.stack([latest, time], axis=1), num_steps)       # [F, n + 1]
+    paths = refine(jnp.stack([jnp.broadcast_to(latest[:, None], checkpoints.shape), checkpoints],
+                             axis=-1), num_steps)                            # [F, n + 1, n + 1]
+    belief, _ = simulate(stats, families, paths)
+    weights = pair_weights(stats)
+    predictions = best(belief[-1], weights)                                  # [F, n + 1]
+    eps = stats.eps
+
+    def switch(carry, checkpoint):
+        persistence, emergence, mode, switches = carry
+        at, prediction = checkpoint
+        vanished = valid & (mode == 1) & (prediction <= stats.delta_low)
+        pi = (jnp.exp(mixture.log_weights(emergence)) * (1 - eps)[:, None]
+              + stats.emergence_pi * eps[:, None])
+        emergence = _restart(emergence, at, pi, vanished)
+        mode = jnp.where(vanished, 0, mode)
+        appeared = valid & (mode == 0) & (prediction >= stats.delta_high)
+        pi = (jnp.exp(mixture.log_weights(persistence)) * (1 - eps)[:, None]
+              + stats.persistence_pi * eps[:, None])
+        persistence = _restart(persistence, at, pi, appeared)
+        return (persistence, emergence, jnp.where(appeared, 1, mode),
+                switches + appeared.astype(jnp.int32)), None
+
+    (persistence, emergence, mode, switches), _ = jax.lax.scan(
+        switch, (stats.persistence, stats.emergence, stats.mode, stats.switches),
+        (checkpoints.T, predictions.T))
+    p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, False)
+    persistence = mixture.observe(persistence, stats.persistence_prior, families.persistence,
+                                  detected, time, p_miss, p_false, valid)
+    p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, True)
+    emergence = mixture.observe(emergence, stats.emergence_prior, families.emergence, detected,
+                                time, p_miss, p_false, valid)
+    return stats._replace(persistence=persistence, emergence=emergence, mode=mode,
+                          switches=switches, latest=jnp.where(valid, time, stats.latest))
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel(families: Families, num_steps: int, chained: bool) -> Kernel:
+    """The kernel of one (prior families, num_steps, chained): every other parameter is state."""
+
+    def init(num_features, start, persistence_first, persistence_second, persistence_pi,
+             emergence_first, emergence_second, emergence_pi, p_miss, p_false, delta_low,
+             delta_high, eps):
+        del num_features
+        infinite = jnp.full_like(start, jnp.inf)
+        return PerpetuaStats(
+            mixture.fresh_filter(start, persistence_pi), mixture.fresh_filter(infinite,
+                                                                               emergence_pi),
+            Prior(persistence_first, persistence_second), Prior(emergence_first,
+                                                                emergence_second),
+            persistence_pi, emergence_pi, jnp.ones(start.shape, jnp.int32),
+            jnp.ones(start.shape, jnp.int32), start, p_miss, p_false, delta_low, delta_high, eps)
+
+    def update(stats: PerpetuaStats, obs):
+        def step(stats, row):
+            times, valid, states = row
+            if obs.group is not None:
+                times, valid = times[obs.group], valid[obs.group]
+            return observe(stats, families, num_steps, states == 1, times, valid), None
+
+        stats, _ = jax.lax.scan(step, stats, (obs.times.T, obs.mask.T, obs.states.T))
+        return stats
+
+    def predict(stats: PerpetuaStats, offsets):
+        # A feature not started yet predicts as one started at the query time.
+        started = ~jnp.isnan(stats.latest)
+        queries = jnp.broadcast_to(offsets[None, :], (len(started), len(offsets)))
+        stats = stats._replace(
+            latest=jnp.where(started, stats.latest, queries[:, 0]),
+            persistence=stats.persistence._replace(
+                start=jnp.where(started, stats.persistence.start, queries[:, 0]),
+                latest=jnp.where(started, stats.persistence.latest, queries[:, 0])))
+        queries = jnp.where(started[:, None], queries, queries[:, :1])
+        belief, _, weights = predict_pairs(stats, families, queries, num_steps, chained)
+        return best(belief, weights)
+
+    return Kernel(init, update, predict)
+
+
+def perpetua(persistence: SurvivalPrior = exponential_prior([1 / 3600, 1 / 86400], [0.6, 0.4]),
+             emergence: SurvivalPrior = exponential_prior([1 / 3600, 1 / 86400], [0.6, 0.4]),
+             P_M=0.1, P_F=0.1, delta_low=0.05, delta_high=0.95, eps=0.1,  # noqa: N803
+             num_steps: int = 5, chained: bool = False) -> TemporalModel:
+    """Perpetua; predict gives P(the feature is present at t) [F].
+
+    persistence, emergence: SurvivalPriors of how long a feature stays present / absent (any
+    family, [K] or [F, K] components; `fit_perpetua` learns them from a history). P_M, P_F: the
+    detector's miss and false-alarm probabilities. delta_low < delta_high: the beliefs at which
+    a present feature is taken as gone and an absent one as back; eps: the share of the prior's
+    weights restored at a switch; num_steps >= 1: the refinement of the switching simulation.
+    All but num_steps and chained are scalars or [F]. chained: predict the query times of a call
+    as one path (the original's behaviour) instead of one path each.
+    `init(F, initialization_time=None)`: when each feature was known present (absolute seconds);
+    None: its first observation.
+    """
+    persistence, emergence = as_prior("persistence", persistence), as_prior("emergence", emergence)
+    scalars = {"P_M": _parameter("P_M", P_M, _probability),
+               "P_F": _parameter("P_F", P_F, _probability),
+               "delta_low": _parameter("delta_low", delta_low, _probability),
+               "delta_high": _parameter("delta_high", delta_high, _probability),
+               "eps": _parameter("eps", eps, _probability)}
+    low, high = np.broadcast_arrays(scalars["delta_low"], scalars["delta_high"])
+    bad = np.flatnonzero(np.atleast_1d(low >= high))
+    if bad.size:
+        index = "" if low.ndim == 0 else f"[{bad[0]}]"
+        raise ValueError(f"delta_low{index} = {float(low.flat[bad[0]])!r} must be < "
+                         f"delta_high{index} = {float(high.flat[bad[0]])!r}")
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)) \
+            or num_steps < 1:
+        raise ValueError(f"num_steps = {num_steps!r} must be an integer >= 1")
+    if not isinstance(chained, (bool, np.bool_)):
+        raise TypeError(f"chained must be True or False, got {chained!r}")
+    lengths = {name: value.size for name, value in scalars.items() if value.ndim == 1}
+    for name, prior in (("persistence", persistence), ("emergence", emergence)):
+        if prior.num_features is not None:
+            lengths[name] = prior.num_features
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"per-feature parameters must have one length, got {lengths}")
+    kernel = _kernel(Families(persistence.family, emergence.family), int(num_steps),
+                     bool(chained))
+
+    def init_options(num_features, padded, initialization_time=None):
+        for name, size in lengths.items():
+            _checks.check_same("num_features", num_features, f"the length of {name}", size)
+        reference, start = mixture.start_times(num_features, padded, initialization_time)
+        arrays = {"start": start}
+        for name, prior in (("persistence", persistence), ("emergence", emergence)):
+            first, second, weights = prior.arrays(num_features, padded)
+            arrays.update({f"{name}_first": first, f"{name}_second": second,
+                           f"{name}_pi": weights})
+        names = {"P_M": "p_miss", "P_F": "p_false", "delta_low": "delta_low",
+                 "delta_high": "delta_high", "eps": "eps"}
+        for name, value in scalars.items():
+            arrays[names[name]] = np.resize(np.broadcast_to(value, (num_features,)),
+                                            padded).astype(np.float32)
+        return reference, arrays
+
+    params = {"persistence": persistence, "emergence": emergence, **scalars,
+              "num_steps": int(num_steps), "chained": bool(chained)}
+    return make_model("perpetua", params, kernel, _check_time_order, init_options)
+
+
+register(ModelSpec(
+    "perpetua", perpetua,
+    options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
+             Option("P_F", number_or_numbers, "probability of detecting an absent feature"),
+             Option("delta_low", number, "belief at which a present feature is taken as gone"),
+             Option("delta_high", number, "belief at which an absent feature is taken as back"),
+             Option("eps", number, "share of the prior weights restored at a switch"),
+             Option("num_steps", integer, "refinement of the switching simulation"),
+             Option("chained", flag, "predict the query times of a call as one path")),
+    examples={"perpetua": {"num_steps": 2},
+              "perpetua_chained": {"num_steps": 1, "chained": True, "eps": 0.2}},
+    invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"delta_low": 0.9, "delta_high": 0.5},
+             {"delta_low": 0.5, "delta_high": 0.5}, {"eps": 1.2}, {"num_steps": 0},
+             {"delta_high": float("nan")}),
+    tolerance=1e-5))
