@@ -4,7 +4,8 @@ from __future__ import annotations
 import importlib
 
 EXTRAS = {"tqdm": "progress", "matplotlib": "plot", "scipy": "stats", "rosbags": "ros",
-          "nbclient": "notebooks", "nbformat": "notebooks"}
+          "nbclient": "notebooks", "nbformat": "notebooks", "zarr": "scale", "dask": "scale",
+          "distributed": "scale"}
 
 
 def require(module: str, purpose: str):
