@@ -9,7 +9,7 @@ import importlib
 import sys
 
 # Module names under tempjax.cli, in the order `tempjax --help` lists them.
-COMMANDS = ["demo", "simulate", "predict", "select", "evaluate", "store"]
+COMMANDS = ["demo", "simulate", "predict", "select", "evaluate", "store", "ros"]
 
 
 def build_parser() -> argparse.ArgumentParser:
