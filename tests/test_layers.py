@@ -22,8 +22,8 @@ LAYERS = {
     "tempjax._native": CORE,
     "tempjax.vision": HARNESS, "tempjax.datasets": HARNESS, "tempjax.evaluation": HARNESS,
     "tempjax.plot": HARNESS, "tempjax._progress": HARNESS, "tempjax._optional": HARNESS,
-    "tempjax._cache": HARNESS, "tempjax.ros": HARNESS, "tempjax.store": HARNESS,
-    "tempjax.distributed": HARNESS,
+    "tempjax._cache": HARNESS, "tempjax._staging": HARNESS, "tempjax.ros": HARNESS,
+    "tempjax.store": HARNESS, "tempjax.distributed": HARNESS, "tempjax.features": HARNESS,
     "tempjax.cli": CLI, "tempjax.__main__": CLI,
 }
 # What the core may import besides the standard library and itself.

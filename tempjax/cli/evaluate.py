@@ -54,8 +54,8 @@ def register(commands) -> None:
     parser.add_argument("--tolerance", type=float, default=30.0, metavar="PX",
                         help="a match is correct within PX of the true shift (default: 30)")
     parser.add_argument("--spacing", type=float, default=30.0, metavar="DAYS",
-                        help="days between sessions, which the data sets do not record "
-                             "(default: 30)")
+                        help="days between sessions, where the data set does not record "
+                             "their times in session_times.txt (default: 30)")
     parser.add_argument("--alpha", type=float, default=0.05,
                         help="significance level of the paired t-tests (default: 0.05)")
     parser.add_argument("--seed", type=int, default=0,

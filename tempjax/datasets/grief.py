@@ -6,6 +6,8 @@ DATASET/ground_truth/angles.txt      places x sessions: horizontal offset (px) o
                                      relative to the first session
 DATASET/ground_truth/location_L.txt  optional, sessions x sessions for place L: entry [a][b] is the
                                      offset of session b relative to session a
+DATASET/session_times.txt            optional, one number per session (file-name order): its
+                                     time in seconds (e.g. Unix; `tempjax import-bag` writes it)
 ```
 For a map image of session a and a view image of session b of one place, the true offset is
 `angles[place, b] - angles[place, a]` (or the pairwise table's entry, where there is one), and a correct
@@ -85,8 +87,9 @@ class GriefDataset(NamedTuple):
 def load_grief(root, session_times=None, spacing: float = 30 * DAY) -> GriefDataset:
     """Read a GRIEF-layout folder.
 
-    session_times: [S] seconds of the sessions in file-name order; default session number x
-    `spacing` (30 days), as the GRIEF sets publish no dates. Missing images, malformed tables and
+    session_times: [S] seconds of the sessions in file-name order; default those of
+    DATASET/session_times.txt, else session number x `spacing` (30 days), as the GRIEF sets
+    publish no dates. Missing images, malformed tables and
     tables that disagree with the images raise ValueError naming the file.
     """
     root = Path(root)
@@ -129,6 +132,12 @@ def load_grief(root, session_times=None, spacing: float = 30 * DAY) -> GriefData
                                      f"offsets (sessions x sessions), found {table.shape[0]} x "
                                      f"{table.shape[1]}")
                 offsets[row] = table
+    times_path = root / "session_times.txt"
+    if session_times is None and times_path.is_file():
+        session_times = _read_table(times_path).reshape(-1)
+        if len(session_times) != len(sessions):
+            raise ValueError(f"{times_path}: {len(session_times)} times for {len(sessions)} "
+                             "sessions")
     return GriefDataset(root, images, places, sessions,
                         _session_times(session_times, sessions, spacing), angles, offsets)
 

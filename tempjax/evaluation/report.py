@@ -1,55 +1,27 @@
 """Files of an evaluation: CSV tables, a Markdown report and PNG figures, written all or nothing."""
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
-import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
 
-from .. import plot
+from .. import _staging, plot
 from .grid import COLUMNS, GridResult, Summary
 
 MARKER = "results.csv"  # a folder holding it is an earlier report and may be replaced
 TOP = 10
 
 
-@contextlib.contextmanager
 def staged_folder(out):
-    """A fresh folder beside `out` to write into; on success it becomes `out`, on any error it is
-    removed and `out` is left as it was. An existing `out` must be empty or an earlier report."""
-    out = Path(out)
-    check_out(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:12]
-    staging = out.with_name(f".{out.name}.partial-{tag}")
-    staging.mkdir()
-    try:
-        yield staging
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    previous = None
-    if out.exists():
-        previous = out.with_name(f".{out.name}.previous-{tag}")
-        out.rename(previous)
-    staging.rename(out)
-    if previous is not None:
-        shutil.rmtree(previous, ignore_errors=True)
+    """`tempjax._staging.staged_folder` for a report: `out` must be empty or an earlier report."""
+    return _staging.staged_folder(out, MARKER, "an earlier report")
 
 
 def check_out(out) -> None:
     """Raise ValueError unless `out` is absent, an empty folder or an earlier report."""
-    out = Path(out)
-    if out.exists():
-        if not out.is_dir():
-            raise ValueError(f"{out} exists and is not a folder")
-        if any(out.iterdir()) and not (out / MARKER).is_file():
-            raise ValueError(f"{out} is a non-empty folder that is not an earlier report (it has "
-                             f"no {MARKER}); choose another --out")
+    _staging.check_out(out, MARKER, "an earlier report")
 
 
 def write_report(folder, result: GridResult, summary: Summary, description: dict) -> list[Path]:
