@@ -19,17 +19,27 @@ def register(commands) -> None:
         "predict", help="score every feature of a history at given times",
         description="Fit a temporal model on HISTORY (a History .npz written by History.save, or "
                     "a BearNav history .txt) and write the score of every feature at every --at "
-                    "time.",
+                    "time. HISTORY may also be a history store (tempjax store import; a .zarr "
+                    "folder or URL): it is then scored block by block on a Dask cluster into "
+                    "--out SCORES.zarr (needs the 'scale' extra).",
         epilog="example: tempjax predict history.npz --model fremen --order 2 "
                "--at 2024-05-01T08:00 --at 1714600000 --out scores.csv")
-    parser.add_argument("history", metavar="HISTORY", help="history file (.npz or .txt)")
+    parser.add_argument("history", metavar="HISTORY",
+                        help="history file (.npz or .txt) or history store (.zarr)")
     add_model_arguments(parser)
     parser.add_argument("--at", action="append", required=True, metavar="TIME",
                         help="prediction time: unix seconds or an ISO 8601 date (UTC unless it "
                              "says otherwise); repeat for several times")
     parser.add_argument("--out", metavar="FILE",
                         help="scores.npz (scores [F, Q], times, ids) or scores.csv "
-                             "(default: CSV on standard output)")
+                             "(default: CSV on standard output); for a store: SCORES.zarr")
+    scale = parser.add_argument_group("history stores")
+    scale.add_argument("--route", help="route of the store (default: its only route)")
+    where = scale.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="Dask scheduler of an existing cluster, e.g. tcp://10.0.0.5:8786")
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="worker processes of the local cluster (default: the cores)")
     parser.set_defaults(run=run)
 
 
@@ -77,8 +87,10 @@ def run(args) -> int:
     import tempjax as tj
 
     model = model_from_args(args)
-    history = read_history_file(Path(args.history))
     times = np.array([parse_time(text) for text in args.at], np.float64)
+    if _is_store(args.history):
+        return _run_store(args, model, times)
+    history = read_history_file(Path(args.history))
     scores = np.asarray(model.predict(tj.fit(model, history), times))
     if args.out is None:
         _write_csv(sys.stdout, scores, args.at, history.ids)
@@ -87,6 +99,41 @@ def run(args) -> int:
     target = args.out or "standard output"
     print(f"scored {scores.shape[0]} features at {len(times)} time(s) with {args.model} "
           f"-> {target}", file=sys.stderr)
+    return 0
+
+
+def _is_store(text: str) -> bool:
+    """A history store: a URL, a .zarr name or a folder with zarr metadata."""
+    return ("://" in text or text.rstrip("/").endswith(".zarr")
+            or (Path(text) / "zarr.json").exists())
+
+
+def _run_store(args, model, times) -> int:
+    from .._optional import require
+
+    distributed = require("distributed", "scoring a history store")
+    from .. import distributed as scoring
+    from .. import store
+
+    if args.out is None or not args.out.rstrip("/").endswith(".zarr"):
+        raise ValueError(f"--out {args.out}: scores of a history store go to a SCORES.zarr store")
+    route = store.open(args.history).route(args.route)
+    client = None
+    if args.scheduler is not None:
+        try:
+            client = distributed.Client(args.scheduler, timeout="20s")
+        except OSError as error:
+            raise ValueError(f"--scheduler {args.scheduler}: no Dask scheduler answered "
+                             f"({error})") from None
+    try:
+        scoring.fit_predict(route, model, times, out=args.out, client=client,
+                            workers=args.workers, progress=True)
+    finally:
+        if client is not None:
+            client.close()
+    print(f"\nscored {route.num_features} features of route {route.name!r} in "
+          f"{route.num_blocks} block(s) at {len(times)} time(s) with {args.model} -> {args.out}",
+          file=sys.stderr)
     return 0
 
 
