@@ -43,7 +43,7 @@ import numpy as np
 import optax
 
 from .. import _checks
-from .._phase import unit_phasor
+from .._phase import PeriodTable, period_table, reduced_angle, unit_phasor
 from .._time import bucket
 from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
@@ -56,6 +56,10 @@ __all__ = ["periodic"]
 INITIAL_CAPACITY = 128
 _REFINE = 17  # points of the spectral refinement around each starting period
 _BLOCK_FEATURES = 512  # features fitted together (per-feature frequencies)
+# Shared frequencies: the widest buffer whose starting spectrum comes from the groups' Gram
+# matrices ([F, C, C]) rather than per-feature phasors, and the groups per step of that loop.
+_GRAM_CAPACITY = 16
+_GROUP_BATCH = 8
 
 
 class PeriodicStats(NamedTuple):
@@ -158,20 +162,23 @@ def _predict(stats: PeriodicStats, offsets: jax.Array) -> jax.Array:
 
 
 def _with_capacity(state, history):
-    """The state with a buffer wide enough for its observations plus the history's (host side)."""
+    """The state with a buffer of the shape bucket of its observations plus the history's (host
+    side): wide enough for all of them, and no wider, as every step of the fit costs in proportion
+    to the buffer's width (a seasonal history of a few visits needs 8 slots, not the initial 128)."""
     if not (isinstance(state, ModelState) and isinstance(history, History)
             and history.num_features == state.num_features):
         return state  # the model's update reports what is wrong
     stats = state.stats
     capacity = stats.times.shape[1]
     count = np.asarray(stats.count)[: state.num_features]
-    needed = int((count + history.mask.sum(axis=1)).max(initial=0))
-    if needed <= capacity:
-        return state
-    extra = ((0, 0), (0, bucket(needed) - capacity))
-    return ModelState(stats._replace(times=jnp.pad(stats.times, extra),
-                                     hits=jnp.pad(stats.hits, extra)),
-                      state.clock, state.num_features)
+    wanted = bucket(int((count + history.mask.sum(axis=1)).max(initial=0)))
+    if wanted > capacity:
+        extra = ((0, 0), (0, wanted - capacity))
+        stats = stats._replace(times=jnp.pad(stats.times, extra), hits=jnp.pad(stats.hits, extra))
+    elif wanted < capacity:
+        # Valid entries come first in the buffer: the slots cut off are all empty.
+        stats = stats._replace(times=stats.times[:, :wanted], hits=stats.hits[:, :wanted])
+    return ModelState(stats, state.clock, state.num_features)
 
 
 def _merge(stats: PeriodicStats, obs: Observations):
@@ -354,20 +361,22 @@ def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kern
     of a side lobe: that is what finds periods off FreMEn's grid.
     """
     features = len(hits)
-    observations = Observations(hits.astype(jnp.int8), centred, valid, None)
-    stats = fremen_kernel.update(fremen_kernel.init(features), observations)
-    power = jnp.sum(fremen_coefficients(stats) ** 2, axis=1)  # [F, candidates], longest first
-    if groups is not None:
-        power = jax.ops.segment_sum(power, groups, num_segments=features)[groups]
-    # top_k puts the lower index (the longer period) first among equal powers, as FreMEn does.
-    index = jax.lax.top_k(power, settings.order)[1]
-    candidates = jnp.asarray(2 * np.pi / default_periods(settings.max_period), jnp.float32)[index]
-
     x = hits.astype(jnp.float32)
     weight = valid.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(weight, axis=1), 1.0)
     mean = jnp.sum(x * weight, axis=1) / n
     deviation = (x - mean[:, None]) * weight / n[:, None]
+    if groups is not None and hits.shape[1] <= _GRAM_CAPACITY:
+        index = _group_strongest(centred, deviation, groups, settings)
+    else:
+        observations = Observations(hits.astype(jnp.int8), centred, valid, None)
+        stats = fremen_kernel.update(fremen_kernel.init(features), observations)
+        power = jnp.sum(fremen_coefficients(stats) ** 2, axis=1)  # [F, candidates], longest first
+        if groups is not None:
+            power = jax.ops.segment_sum(power, groups, num_segments=features)[groups]
+        # top_k puts the lower index (the longer period) first among equal powers, as FreMEn does.
+        index = jax.lax.top_k(power, settings.order)[1]
+    candidates = jnp.asarray(2 * np.pi / default_periods(settings.max_period), jnp.float32)[index]
     spacing = 2 * np.pi / settings.max_period
     offsets = jnp.asarray(np.linspace(-0.5, 0.5, _REFINE) * spacing, jnp.float32)
     nearby = (candidates[:, :, None] + offsets).reshape(features, -1)  # [F, K * R]
@@ -385,6 +394,42 @@ def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kern
     matched = jnp.sum(x * weight, axis=1)
     intercept = jnp.log((matched + 0.5) / (jnp.sum(weight, axis=1) - matched + 0.5))
     return intercept, coefficients, jnp.take_along_axis(nearby, pick, axis=1), candidates
+
+
+def _group_strongest(centred, deviation, groups, settings: _Settings):
+    """[F, K] indices of the `order` candidates of largest |c_k|^2 summed over each group, from
+    one row of phasors per group rather than per feature.
+
+    The features of a group share their times, so sum_f |c_fk|^2 = e_k^H M e_k with e_k the
+    group's phasors [C] and M = sum_f d_f d_f^T the Gram matrix [C, C] of its members'
+    deviations d = (x - p0) / n: the FreMEn spectrum (c_k = sum_t d_t e^{j w_k t}) summed over the
+    group. Groups (labels 0 .. G - 1) are handled a batch at a time in a loop of G / batch steps.
+    """
+    features, capacity = centred.shape
+    group_times = jnp.zeros_like(centred).at[groups].set(centred)  # members' times are the same
+    gram = jax.ops.segment_sum(deviation[:, :, None] * deviation[:, None, :], groups,
+                               num_segments=features)
+    table = period_table(default_periods(settings.max_period))
+    column = PeriodTable(*(np.asarray(field)[:, None] for field in table))
+    batch = min(features, _GROUP_BATCH)
+    rows = -(-features // batch) * batch
+    group_times = jnp.pad(group_times, ((0, rows - features), (0, 0)))
+    gram = jnp.pad(gram, ((0, rows - features), (0, 0), (0, 0)))
+
+    def strongest(i, index):
+        start = i * batch
+        times = jax.lax.dynamic_slice_in_dim(group_times, start, batch)
+        members = jax.lax.dynamic_slice_in_dim(gram, start, batch)
+        cos, sin = unit_phasor(reduced_angle(times[:, None, :], column))  # [B, candidates, C]
+        power = (jnp.sum(jnp.einsum("bkt,btu->bku", cos, members, precision=_EXACT) * cos, 2)
+                 + jnp.sum(jnp.einsum("bkt,btu->bku", sin, members, precision=_EXACT) * sin, 2))
+        # top_k puts the lower index (the longer period) first among equal powers, as FreMEn does.
+        return jax.lax.dynamic_update_slice_in_dim(
+            index, jax.lax.top_k(power, settings.order)[1], start, axis=0)
+
+    used = -(-(jnp.max(groups) + 1) // batch)
+    index = jax.lax.fori_loop(0, used, strongest, jnp.zeros((rows, settings.order), jnp.int32))
+    return index[groups]
 
 
 def _newton(intercept, coefficients, frequencies, centred, x, weight, settings: _Settings):
