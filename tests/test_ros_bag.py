@@ -304,3 +304,19 @@ def test_stromovka_images_through_a_bag(tmp_path, data):
                 cv2.imread(str(out / "images" / f"{session + 1:02d}{place + 1:02d}.png"), 0),
                 route[place, session])
     np.testing.assert_allclose(np.diff(np.loadtxt(out / "session_times.txt")), 180 * 86400)
+
+
+def test_places_at_multiples_of_a_decimal_spacing_and_the_two_digit_limit(tmp_path, route):
+    bag = tmp_path / "dense.bag"
+    write_route_bag(bag, list(route[:, 0]), frames_per_place=40)
+    # Frames every 0.025 m (odometry sums round differently from multiples of the spacing).
+    sessions = import_bags([bag], tmp_path / "a", images="/camera/image", odometry="/odom",
+                           spacing=0.1, show_progress=False)
+    assert sessions[0].places_found == 30
+    with pytest.raises(ValueError, match=r"dense\.bag: more than 99 places at spacing 0\.025 m"):
+        import_bags([bag], tmp_path / "b", images="/camera/image", odometry="/odom",
+                    spacing=0.025, show_progress=False)
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["a", "dense.bag"]
+    assert import_bags([bag], tmp_path / "c", images="/camera/image", odometry="/odom",
+                       spacing=0.025, format="local-maps", show_progress=False,
+                       settings=tj.vision.FeatureSettings(num_features=20))[0].places_found == 120

@@ -21,9 +21,12 @@ Export (`write_history_bag`): a History's states and observation times, one mess
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
 
@@ -33,6 +36,7 @@ import numpy as np
 from .. import _checks, _staging
 from .._optional import require
 from .._progress import progress
+from ..datasets.local_maps import write_local_map
 from ..vision import FeatureSettings, detect
 
 FORMATS = ("traversals", "local-maps")
@@ -46,6 +50,10 @@ ENCODINGS = {"mono8": (1, None), "8UC1": (1, None), "bgr8": (3, None), "8UC3": (
              "rgba8": (4, cv2.COLOR_RGBA2BGRA)}
 STORAGES = ("rosbag1", "sqlite3", "mcap")
 _MAX_NUMBER = 99  # the GRIEF layout numbers sessions and places with two digits
+# A distance this close below a place reaches it (m): sums of positions and multiples of the
+# spacing round differently.
+_ROUNDING = 1e-6
+_WORKERS = min(4, os.cpu_count() or 1)
 
 
 class PlacedImage(NamedTuple):
@@ -114,7 +122,9 @@ def import_bags(bags: Sequence, out, images: str, spacing: float, odometry: str 
     order = sorted(bags, key=lambda bag: (starts[bag], str(bag)))
     pose_topic = odometry if odometry is not None else distance
     sessions = []
-    with _staging.staged_folder(out, MARKER, "an earlier bag import") as folder:
+    with (_staging.staged_folder(out, MARKER, "an earlier bag import") as folder,
+          ThreadPoolExecutor(_WORKERS) as pool):
+        writes = _Writes(pool)
         if format == "traversals":
             (folder / "images").mkdir()
         for number, bag in enumerate(order, start=1):
@@ -129,14 +139,16 @@ def import_bags(bags: Sequence, out, images: str, spacing: float, odometry: str 
                                          f"{spacing:g} m; the traversals layout numbers places "
                                          "with two digits: use a larger spacing or the local-maps "
                                          "format")
-                    _write_image(folder / "images" / f"{number:02d}{item.place:02d}.png",
-                                 item.image)
+                    writes.submit(_write_image,
+                                  folder / "images" / f"{number:02d}{item.place:02d}.png",
+                                  item.image)
                 else:
-                    from ..datasets.local_maps import write_local_map
-                    write_local_map(folder / f"{number:02d}_{item.distance:.3f}.yaml",
-                                    detect(item.image, settings), image=item.image)
+                    writes.submit(_write_local_map,
+                                  folder / f"{number:02d}_{item.distance:.3f}.yaml", item.image,
+                                  settings)
                 places.append({"place": item.place, "distance": item.distance,
                                "time": item.stamp / 1e9})
+            writes.finish()
             if not places:
                 raise ValueError(f"{bag}: no image on {images} after the first message on "
                                  f"{pose_topic}; nothing to place")
@@ -179,9 +191,32 @@ def import_bags(bags: Sequence, out, images: str, spacing: float, odometry: str 
             for s in sessions]
 
 
+class _Writes:
+    """Files written on worker threads while the next images are read (OpenCV's encoders and
+    detectors release the GIL); at most 2 x _WORKERS wait, so that a long bag does not pile up in
+    memory. A failed write raises here, in the reading thread."""
+
+    def __init__(self, pool: ThreadPoolExecutor):
+        self._pool = pool
+        self._pending = collections.deque()
+
+    def submit(self, function, *arguments) -> None:
+        self._pending.append(self._pool.submit(function, *arguments))
+        while len(self._pending) > 2 * _WORKERS:
+            self._pending.popleft().result()
+
+    def finish(self) -> None:
+        while self._pending:
+            self._pending.popleft().result()
+
+
 def _write_image(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(path), image):
         raise ValueError(f"{path}: OpenCV could not write the image")
+
+
+def _write_local_map(path: Path, image: np.ndarray, settings: FeatureSettings) -> None:
+    write_local_map(path, detect(image, settings), image=image)
 
 
 def _start_time(bag: Path) -> int:
@@ -278,9 +313,9 @@ class _Placed:
                     bar.update(1)
                     if connection.topic == images:
                         self._count += 1
-                        if travelled is None or travelled < (place - 1) * spacing:
+                        if travelled is None or travelled < (place - 1) * spacing - _ROUNDING:
                             continue  # not deserialised: only placed images are decoded
-                        if travelled >= place * spacing:
+                        if travelled >= place * spacing - _ROUNDING:
                             raise ValueError(
                                 f"{bag}: no image on {images} between {(place - 1) * spacing:g} "
                                 f"and {place * spacing:g} m (place {place}; the next came at "
