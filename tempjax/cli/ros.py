@@ -1,6 +1,8 @@
 """tempjax ros: the live ROS 1 nodes (the temporal map preprocessor, a standalone navigator)."""
 from __future__ import annotations
 
+from ..models.registry import flag
+
 _COMMON = (
     ("folder", None, "folder of the local maps <prefix>_<distance>.yaml"),
     ("prefix", None, "name of the route (the maps' file prefix)"),
@@ -25,9 +27,10 @@ _NAVIGATOR = (
     ("upper", None, "use only the upper fraction of the camera image"),
     ("ratio", 0.8, "ratio test of the matching"),
     ("max_dy", 50.0, "drop matches whose vertical difference exceeds this (px)"),
+    ("view_descriptors", False, "send the view's descriptors in /navigationInfo too"),
 )
 _TYPES = {"stc_model_param": float, "stc_strategy_param": float, "time": float, "seed": int,
-          "gain": float, "features": int, "upper": float, "ratio": float, "max_dy": float}
+          "gain": float, "view_descriptors": flag, "features": int, "upper": float, "ratio": float, "max_dy": float}
 
 
 def register(commands) -> None:

@@ -5,7 +5,9 @@ pairs (the format `tempjax.io.read_history` reads). stroll_bearnav's listener re
 every navigation message; so does this, but never in place: the whole file is written beside
 itself, flushed to the disk (fsync), renamed over the old one (os.replace) and the folder synced,
 so that a node stopped at any moment leaves either the old or the new file, each complete, and a
-restarted node resumes from it. Lines of features it does not know (other routes) are kept.
+restarted node resumes from it. Lines of features it does not know (other routes) are kept. The
+text of every line is kept in memory and extended by each observation, so a rewrite is one join
+of the lines (the numbers are written as `tempjax.write_history` writes them).
 """
 from __future__ import annotations
 
@@ -15,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ..history import KEYPOINT_FIELDS, History
-from ..io import read_history, write_history
+from ..io import read_history
+from ..io.bearnav import _format
 
 
 def feature_key(feature_id: str) -> tuple[int, str] | None:
@@ -40,6 +43,7 @@ class HistoryFile:
         self.keypoints: list[np.ndarray] = []
         self.times: list[list[float]] = []
         self.states: list[list[int]] = []
+        self.lines: list[str] = []
         self._rows: dict = {}
         if self.path.exists():
             self._load()
@@ -58,6 +62,10 @@ class HistoryFile:
         self.keypoints.append(np.asarray(keypoint, np.float64))
         self.times.append(list(times))
         self.states.append(list(states))
+        fields = [feature_id, *(_format(value) for value in self.keypoints[-1])]
+        for when, state in zip(times, states):
+            fields += [_format(when), str(int(state))]
+        self.lines.append(" ".join(fields))
         key = feature_key(feature_id)
         self._rows.setdefault(key if key is not None else feature_id, row)
         return row
@@ -101,19 +109,22 @@ class HistoryFile:
     def append(self, rows, time: float, states) -> None:
         """One observation (`time`, `states[i]`) of each feature `rows[i]`, on disk when this
         returns."""
+        pair = f" {_format(time)} "
         for row, state in zip(np.asarray(rows).tolist(), np.asarray(states).tolist()):
             self.times[row].append(float(time))
             self.states[row].append(int(state))
+            self.lines[row] += pair + str(int(state))
         self.save()
 
     def save(self) -> None:
         """Write every feature that has observations, atomically and durably."""
-        written = [row for row in range(len(self)) if self.times[row]]
-        if not written:
+        text = "".join(line + "\n" for line, times in zip(self.lines, self.times) if times)
+        if not text:
             return
         temporary = self.path.with_name(f".{self.path.name}.writing")
-        write_history(self.history(written), temporary)
-        with open(temporary, "rb+") as file:
+        with open(temporary, "w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
             os.fsync(file.fileno())
         os.replace(temporary, self.path)
         folder = os.open(self.path.parent, os.O_RDONLY)

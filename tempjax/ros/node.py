@@ -68,6 +68,7 @@ class TemporalNode:
                                    self.config, seed=int(params.get("seed") or 0))
         self.lock = threading.Lock()
         self.selection: Selection | None = None
+        self.local_map = None
         self.distance = 0.0
         self.map_changes = 0
         self._keys = [self._keypoint_index(local.keypoints) for local in self.route.maps]
@@ -96,12 +97,17 @@ class TemporalNode:
             index = self.route.map_at(self.distance)
             if self.selection is not None and self.selection.map_index == index:
                 return
-            self.selection = self.route.select(index, self.prediction_time())
+            self.select(index)
             self.map_changes += 1
-            self.map_publisher.publish(self.feature_array(self.selection))
+            self.map_publisher.publish(self.local_map)
             self.rospy.loginfo("map %d at %.3f m: %d of %d features selected (%s)", index,
                                self.route.distances[index], len(self.selection.features),
                                len(self.route.maps[index].keypoints), self.config.description)
+
+    def select(self, map_index: int) -> None:
+        """Select the temporally local map of `map_index` now, and its message."""
+        self.selection = self.route.select(map_index, self.prediction_time())
+        self.local_map = self.feature_array(self.selection)
 
     def feature_array(self, selection: Selection):
         local = self.route.maps[selection.map_index]
@@ -194,6 +200,8 @@ class NavigatorNode(TemporalNode):
                                         params.get("upper") or None).checked()
         self.ratio = float(params.get("ratio") or 0.8)
         self.max_dy = float(params.get("max_dy") or 50.0)
+        self.published_at = None
+        self.view_descriptors = bool(params.get("view_descriptors"))
         self.command = rospy.Publisher("/cmd", Twist, queue_size=1)
         self.info = rospy.Publisher("/navigationInfo", self.msg.NavigationInfo, queue_size=10)
         rospy.Subscriber("/distance", Float32, self.on_distance, queue_size=1)
@@ -220,21 +228,25 @@ class NavigatorNode(TemporalNode):
         twist.angular.z = self.gain * frame.shift
         self.command.publish(twist)
         self.info.publish(self.navigation_info(selection, frame, stamp))
+        self.published_at = wallclock.perf_counter()  # the correction is out: its latency ends
         self.route.observe(selection.map_index, selection.features, frame.labels,
                            self.observation_time(stamp))
         return frame.shift
 
     def navigation_info(self, selection: Selection, frame, stamp):
         info = self.msg.NavigationInfo()
-        info.map = self.feature_array(selection)
+        info.map = self.local_map
         info.view.header.stamp = stamp
         info.view.distance = self.distance
-        descriptors = frame.view.descriptors.astype(np.float32)
-        for row, descriptor in zip(frame.view.keypoints, descriptors):
+        # The view's keypoints without descriptors (nobody downstream matches them again;
+        # ~view_descriptors sends them too, at some 100 ms per frame of 2000 ORB features).
+        descriptors = (frame.view.descriptors.astype(np.float32).tolist()
+                       if self.view_descriptors else [[]] * frame.view.num_features)
+        for row, descriptor in zip(frame.view.keypoints.tolist(), descriptors):
             x, y, size, angle, response, octave = row
             info.view.feature.append(self.msg.Feature(
                 x=x, y=y, size=size, angle=angle, response=response, octave=int(octave),
-                class_id=-1, descriptor=descriptor.tolist(), rating=0.0))
+                class_id=-1, descriptor=descriptor, rating=0.0))
         matched = frame.matches.matched
         info.histogram = np.asarray(frame.vote.histogram).astype(int).tolist()
         info.mapMatchIndex = frame.matches.view_index.astype(int).tolist()
