@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import _checks, _native
+from . import _checks, _native, _sharding
 from ._time import bucket
 
 KINDS = ("all", "n_best", "quantile", "monte_carlo")
@@ -619,7 +619,7 @@ class _Batch(NamedTuple):
         padded = bucket(width)
         if group_array is None:
             if padded == width:
-                return cls(jnp.asarray(rows), None, 1, shape)
+                return cls(_sharding.place_features(rows, axis=-1), None, 1, shape)
             group_array = np.zeros(width, np.int32)
         # One more map for the padding features; the map count is bucketed too.
         total = bucket(count + 1)
@@ -632,7 +632,8 @@ class _Batch(NamedTuple):
         else:
             group_array = np.pad(group_array.reshape(-1, width), ((0, 0), (0, pad)),
                                  constant_values=total - 1)
-        return cls(jnp.asarray(rows), jnp.asarray(group_array), total, shape)
+        return cls(_sharding.place_features(rows, axis=-1),
+                   _sharding.place_features(group_array, axis=-1), total, shape)
 
 
 def _count_parameter(name: str, value, leading) -> jax.Array:

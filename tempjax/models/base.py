@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _checks
+from .. import _checks, _sharding
 from .._time import as_origin, bucket, to_offsets
 from ..history import History, Observations
 
@@ -221,9 +221,14 @@ def device_observations(history: History, num_features: int, reference: int) -> 
         # Exact in float64 before the one rounding to float32.
         times = np.where(obs.mask, times.astype(np.float64) + shift, 0).astype(np.float32)
     # device_put, not jnp.asarray: on the CPU it adopts the history's aligned arrays without a copy.
-    return Observations(jax.device_put(obs.states), jax.device_put(times),
-                        jax.device_put(obs.mask),
-                        None if obs.group is None else jax.device_put(obs.group))
+    # The feature axis is split over the local devices where there are several; the event
+    # layout's times and mask have one row per feature, the map layout's one per map.
+    per_feature = obs.group is None
+    return Observations(_sharding.place_features(obs.states),
+                        _sharding.place_features(times) if per_feature else jax.device_put(times),
+                        (_sharding.place_features(obs.mask) if per_feature
+                         else jax.device_put(obs.mask)),
+                        None if per_feature else _sharding.place_features(obs.group))
 
 
 def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
