@@ -78,15 +78,17 @@ def test_ros1_odometry_gives_one_session_per_bag_in_recording_order(tmp_path, ro
 @pytest.mark.parametrize("storage, extension", [("sqlite3", ""), ("mcap", "")])
 @pytest.mark.parametrize("encoding, compressed", [("rgb8", False), ("bgr8", False),
                                                    ("png", True)])
-def test_ros2_distance_topic_and_image_encodings(tmp_path, route, storage, extension, encoding,
-                                                 compressed):
+def test_ros2_storages_pose_sources_and_image_encodings(tmp_path, route, storage, extension,
+                                                        encoding, compressed):
     images = list(route[:, 0])
     bag = tmp_path / "drive"
-    write_route_bag(bag, images, storage=storage, source="distance", encoding=encoding,
+    source = "distance" if storage == "sqlite3" else "odometry"
+    write_route_bag(bag, images, storage=storage, source=source, encoding=encoding,
                     compressed=compressed, distance_type="std_msgs/msg/Float64", spacing=0.5)
     out = tmp_path / "set"
-    sessions = import_bags([bag], out, images="/camera/image", distance="/distance",
-                           spacing=0.5, show_progress=False)
+    topic = {"distance": "/distance"} if source == "distance" else {"odometry": "/odom"}
+    sessions = import_bags([bag], out, images="/camera/image", spacing=0.5, **topic,
+                           show_progress=False)
     assert sessions[0].places_found == 3
     for place, image in enumerate(images, start=1):
         written = cv2.imread(str(out / "images" / f"01{place:02d}.png"), cv2.IMREAD_UNCHANGED)
@@ -222,6 +224,13 @@ def test_errors_leave_an_earlier_import_as_it_was(tmp_path, route):
     (other / "mine.txt").write_text("keep")
     with pytest.raises(ValueError, match="not an earlier bag import"):
         import_bags([bag], other, images="/camera/image", odometry="/odom", spacing=1.0)
+    twin = tmp_path / "twin.bag"
+    write_route_bag(twin, list(route[:, 1]))  # recorded at the same time as monday.bag
+    with pytest.raises(ValueError, match=r"(monday|twin)\.bag: its first placed image "
+                                         r"\(1700000000\.000 s\) is not after that of "):
+        import_bags([bag, twin], tmp_path / "twins", images="/camera/image", odometry="/odom",
+                    spacing=1.0, show_progress=False)
+    assert not (tmp_path / "twins").exists()
     with pytest.raises(ValueError, match=r"spacing must be > 0"):
         import_bags([bag], out, images="/camera/image", odometry="/odom", spacing=0.0)
 
@@ -320,3 +329,11 @@ def test_places_at_multiples_of_a_decimal_spacing_and_the_two_digit_limit(tmp_pa
     assert import_bags([bag], tmp_path / "c", images="/camera/image", odometry="/odom",
                        spacing=0.025, format="local-maps", show_progress=False,
                        settings=tj.vision.FeatureSettings(num_features=20))[0].places_found == 120
+
+
+def test_without_rosbags_the_commands_name_the_extra(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "rosbags.highlevel", None)
+    code = main(["import-bag", str(tmp_path / "any.bag"), "--images", "/camera/image",
+                 "--odometry", "/odom", "--spacing", "1", "--out", str(tmp_path / "set")])
+    error = capsys.readouterr().err
+    assert code == 2 and "pip install 'tempjax[ros]'" in error and error.count("\n") == 1
