@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -102,7 +103,10 @@ def ros(tmp_path_factory):
     port = _free_port()
     env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}", ROS_IP="127.0.0.1",
                ROS_HOSTNAME="127.0.0.1", ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"),
-               TEMPJAX_CACHE=str(tmp_path_factory.mktemp("cache")))
+               TEMPJAX_CACHE=str(tmp_path_factory.mktemp("cache")),
+               # The nodes share the suite's persistent XLA compilation cache (conftest.py).
+               JAX_COMPILATION_CACHE_DIR=str(jax.config.jax_compilation_cache_dir),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
     for name in ("ROS_MASTER_URI", "ROS_IP", "ROS_HOSTNAME", "ROS_HOME", "ROS_LOG_DIR"):
         os.environ[name] = env[name]
     master = Master(port, env)
@@ -359,33 +363,20 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
         # reaches it (its /distance moves it to another map, which it publishes).
         ros["master"].start()
         local_maps.messages.clear()
-        helper = subprocess.run(
-            [sys.executable, "-c", _LATE_PUBLISHER, str(float(PLACE))], env=ros["env"],
-            timeout=40, capture_output=True, text=True)
-        assert helper.returncode == 0, helper.stderr + node.output()
+        late = subprocess.Popen(["rostopic", "pub", "-r", "5", "/distance", "std_msgs/Float32",
+                                 f"data: {float(PLACE)}"], env=ros["env"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            moved = local_maps.wait(1, 40, "the map of the late publisher's distance\n"
+                                    + node.output())
+        finally:
+            late.terminate()
+            late.wait(10)
+        assert moved.id == str(route["paths"][PLACE])
         assert "registered again with the ROS master" in node.output()
     finally:
         local_maps.close()
         assert node.stop() == 0, node.output()
-
-
-# A node started after the master's restart: it publishes a distance until the preprocessor
-# answers with the local map of that distance.
-_LATE_PUBLISHER = """
-import sys, time, rospy
-from std_msgs.msg import Float32
-from tempjax.ros import messages
-msg = messages.message_module()
-rospy.init_node("late_publisher", anonymous=True)
-answers = []
-rospy.Subscriber("/localMap", msg.FeatureArray, answers.append)
-publisher = rospy.Publisher("/distance", Float32, queue_size=1)
-deadline = time.time() + 30
-while time.time() < deadline and not any(a.distance == float(sys.argv[1]) for a in answers):
-    publisher.publish(Float32(float(sys.argv[1])))
-    time.sleep(0.2)
-sys.exit(0 if answers else 1)
-"""
 
 
 def _with_observations(history, route, selected, labels, stamp):
