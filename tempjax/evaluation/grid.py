@@ -148,7 +148,8 @@ class GridResult(NamedTuple):
     n_matched, n_correct, n_incorrect: [C, N] int32 matches of the selected features (correct: within
     the tolerance of the true shift). shift: [C, N] the voted dx (px). deviation: [C, N]
     |true offset - estimated offset| (px). sessions, places: [N] the case's traversal and map.
-    selected: [C, N] number of selected features.
+    selected: [C, N] number of selected features. map_sessions: [N] the case's map session (None
+    where one map serves every case).
     """
 
     configurations: tuple
@@ -160,10 +161,30 @@ class GridResult(NamedTuple):
     n_incorrect: np.ndarray
     shift: np.ndarray
     deviation: np.ndarray
+    map_sessions: np.ndarray | None = None
 
     @property
     def labels(self) -> list[str]:
         return [c.label for c in self.configurations]
+
+    @property
+    def r_ca(self) -> np.ndarray:
+        """[C, N] correct / all matches of every case (0 where nothing was matched)."""
+        return np.asarray(navigation.r_ca(self.n_correct, self.n_matched), np.float64)
+
+
+def concatenate(results: Sequence[GridResult]) -> GridResult:
+    """The cases of several results of the same configurations, one after the other."""
+    first = results[0]
+    for other in results[1:]:
+        if other.configurations != first.configurations:
+            raise ValueError("the results hold different configurations")
+    joined = {field: np.concatenate([getattr(r, field) for r in results], axis=-1)
+              for field in GridResult._fields[1:-1]}
+    maps = [r.map_sessions for r in results]
+    joined["map_sessions"] = (None if any(m is None for m in maps)
+                              else np.concatenate(maps))
+    return GridResult(first.configurations, **joined)
 
 
 def run_grid(training: History, test: Traversals, configurations: Sequence[Configuration],
@@ -179,7 +200,7 @@ def run_grid(training: History, test: Traversals, configurations: Sequence[Confi
     tolerance = _checks.positive("tolerance", tolerance)
     configurations = tuple(configurations)
     keep = selections(training, test, configurations, model_specs, seed, show_progress)
-    return _vote(configurations, test, keep, tolerance)
+    return vote(configurations, test, keep, tolerance)
 
 
 def selections(training: History, test: Traversals, configurations: Sequence[Configuration],
@@ -196,6 +217,19 @@ def selections(training: History, test: Traversals, configurations: Sequence[Con
                          f"{test.num_features} features, got {training!r}")
     specs = {(spec.name, spec.parameter): spec for spec in model_specs}
     specs.setdefault(("static", None), ModelSpec("static", None, {}))
+    groups = model_groups(configurations, specs)
+    keep = np.zeros((len(configurations), test.num_traversals, test.num_features), bool)
+    for key, members in progress(list(groups.items()), desc="models", enabled=show_progress):
+        model = specs[key].build()
+        scores = jnp.asarray(model.predict(models.fit(model, training), test.times)).T  # [Q, F]
+        random_key = jax.random.fold_in(jax.random.key(seed), zlib.crc32(repr(key).encode()))
+        select_members(keep, configurations, members, scores, test, random_key)
+    return keep
+
+
+def model_groups(configurations: Sequence[Configuration], specs: dict) -> dict:
+    """{(model, parameter): [indices of the configurations of that model]}, in grid order; every
+    model must be in `specs` (keyed alike)."""
     groups = {}
     for index, configuration in enumerate(configurations):
         key = (configuration.model, configuration.parameter)
@@ -203,23 +237,30 @@ def selections(training: History, test: Traversals, configurations: Sequence[Con
             raise ValueError(f"configuration {configuration.label!r}: no model "
                              f"{configuration.model!r} with parameter {configuration.parameter!r}")
         groups.setdefault(key, []).append(index)
-    keep = np.zeros((len(configurations), test.num_traversals, test.num_features), bool)
-    for key, members in progress(list(groups.items()), desc="models", enabled=show_progress):
-        model = specs[key].build()
-        scores = jnp.asarray(model.predict(models.fit(model, training), test.times)).T  # [Q, F]
-        random_key = jax.random.fold_in(jax.random.key(seed), zlib.crc32(repr(key).encode()))
-        by_kind = {}
-        for index in members:
-            by_kind.setdefault(configurations[index].strategy, []).append(index)
-        for kind, indices in by_kind.items():
-            keep[indices] = _select(kind, [configurations[i].strategy_parameter for i in indices],
-                                    scores, test.feature_map, test.num_maps, random_key)
-    return keep
+    return groups
 
 
-def _select(kind: str, parameters, scores, feature_map, num_maps, key) -> np.ndarray:
+def select_members(keep: np.ndarray, configurations, members, scores, test: Traversals,
+                   random_key) -> None:
+    """Write into keep [C, Q, F] the selections of the configurations `members` (of one model)
+    from its scores [Q, F] at the Q test traversals: one call per strategy kind."""
+    by_kind = {}
+    for index in members:
+        by_kind.setdefault(configurations[index].strategy, []).append(index)
+    response = test.keypoints[:, KEYPOINT_RESPONSE] if test.keypoints is not None else None
+    for kind, indices in by_kind.items():
+        keep[indices] = _select(kind, [configurations[i].strategy_parameter for i in indices],
+                                scores, test.feature_map, test.num_maps, random_key, response)
+
+
+KEYPOINT_RESPONSE = 4  # column of the detector response in the traversals' keypoints
+
+
+def _select(kind: str, parameters, scores, feature_map, num_maps, key, response=None
+            ) -> np.ndarray:
     """[P, Q, F] masks of one strategy kind with P parameters, in one (compiled) call: the
-    strategies batch over leading axes with one parameter per batch row."""
+    strategies batch over leading axes with one parameter per batch row. Quantile breaks ties
+    of the scores by the detector response [F] (then the index)."""
     batch = jnp.broadcast_to(scores, (len(parameters),) + scores.shape)
     if kind == "all":
         return np.asarray(strategies.all(batch, feature_map, num_maps))
@@ -234,8 +275,9 @@ def _select(kind: str, parameters, scores, feature_map, num_maps, key) -> np.nda
     raise ValueError(f"unknown strategy {kind!r}; choose from {strategies.KINDS}")
 
 
-def _vote(configurations, test: Traversals, keep: np.ndarray, tolerance: float) -> GridResult:
-    """Vote every configuration x traversal x map with the selected features' matches, in one call."""
+def vote(configurations, test: Traversals, keep: np.ndarray, tolerance: float) -> GridResult:
+    """Vote every configuration x traversal x map with the selected features' matches [C, Q, F],
+    in one call."""
     mask = keep & test.matched                                        # [C, Q, F]
     dx = np.broadcast_to(test.dx, mask.shape)
     metrics = navigation.evaluate(dx, mask, test.expected.T, tolerance, groups=test.feature_map,
@@ -257,26 +299,40 @@ class Summary(NamedTuple):
     """The tables of a GridResult.
 
     rows: one dict per configuration (in the result's order) with the columns of `COLUMNS`.
-    tests: the paired t-tests of the deviations; domination: their domination counts.
+    tests: the paired t-tests of the deviations between every two configurations; domination:
+    their domination counts (the thesis' table). deviation, r_ca: every configuration against the
+    baseline on the per-case deviation and r_c/a (paired t-test, Holm's correction over the
+    configurations, bootstrap interval of the mean difference).
     """
 
     rows: list
     tests: statistics.PairedTests
     domination: statistics.Domination
+    deviation: statistics.PairedDifference | None = None
+    r_ca: statistics.PairedDifference | None = None
 
 
 GOOD_DEVIATION = 35.0  # px; the share of cases below it is reported
 COLUMNS = ("model", "parameter", "strategy", "strategy_parameter", "selected", "n_matched",
            "n_correct", "n_incorrect", "r_ca", "r_ci", "mean_deviation", "median_deviation",
-           "share_under_35", "n_d", "n_s", "delta", "p_vs_baseline", "vs_baseline")
+           "share_under_35", "n_d", "n_s", "delta", "p_vs_baseline", "vs_baseline",
+           "deviation_difference", "deviation_ci_low", "deviation_ci_high", "p_deviation",
+           "p_deviation_holm", "deviation_vs_baseline", "r_ca_difference", "r_ca_ci_low",
+           "r_ca_ci_high", "p_r_ca", "p_r_ca_holm", "r_ca_vs_baseline")
 
 
-def summarise(result: GridResult, alpha: float = 0.05) -> Summary:
+def summarise(result: GridResult, alpha: float = 0.05, seed: int = 0) -> Summary:
     """Per configuration: means over the test cases of the counts and ratios
     (`navigation.summary`), the deviation's mean, median and share below 35 px, the domination
-    counts of the paired t-tests and the test against the baseline (the first configuration)."""
+    counts of the paired t-tests (p_vs_baseline, vs_baseline: the uncorrected test against the
+    baseline, the first configuration, as in the thesis' table), and against the baseline on the
+    deviation and on r_c/a: the mean paired difference (configuration - baseline), its 95%
+    bootstrap interval (seeded), the paired t-test's p-value, Holm's correction of it over the
+    configurations and the verdict at `alpha` after the correction."""
     tests = statistics.paired_tests(result.deviation, alpha)
     counts = statistics.domination(tests.better)
+    deviation = statistics.against_reference(result.deviation, 0, alpha, seed=seed)
+    r_ca = statistics.against_reference(result.r_ca, 0, alpha, lower_is_better=False, seed=seed)
     rows = []
     for index, configuration in enumerate(result.configurations):
         columns = navigation.summary(navigation.NavigationMetrics(
@@ -284,6 +340,16 @@ def summarise(result: GridResult, alpha: float = 0.05) -> Summary:
             result.shift[index], result.deviation[index]))
         verdict = ("better" if tests.better[index, 0] else
                    "worse" if tests.better[0, index] else "")
+        against = {}
+        for name, test in (("deviation", deviation), ("r_ca", r_ca)):
+            against |= {
+                f"{name}_difference": float(test.difference[index]),
+                f"{name}_ci_low": float(test.low[index]),
+                f"{name}_ci_high": float(test.high[index]),
+                f"p_{name}": float(test.pvalue[index]),
+                f"p_{name}_holm": float(test.adjusted[index]),
+                f"{name}_vs_baseline": ("better" if test.better[index] else
+                                        "worse" if test.worse[index] else "")}
         rows.append({
             "model": configuration.model, "parameter": configuration.parameter,
             "strategy": configuration.strategy,
@@ -295,5 +361,6 @@ def summarise(result: GridResult, alpha: float = 0.05) -> Summary:
             "n_d": int(counts.n_d[index]), "n_s": int(counts.n_s[index]),
             "delta": int(counts.delta[index]),
             "p_vs_baseline": float(tests.pvalue[index, 0]), "vs_baseline": verdict,
+            **against,
         })
-    return Summary(rows, tests, counts)
+    return Summary(rows, tests, counts, deviation, r_ca)
