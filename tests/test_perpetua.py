@@ -1,6 +1,7 @@
 """Emergence / mixture filters and Perpetua against the original implementation's outputs
 (perpetua_reference.npz: fixed parameters, float32), and their parameter checks."""
 import functools
+import importlib
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,9 @@ import pytest
 
 import tempjax as tj
 from tempjax.models import _mixture_filter as mixture
-from tempjax.models import perpetua as perpetua_module
+
+# tempjax.models.perpetua is the constructor; the module holds the kernel's parts.
+perpetua_module = importlib.import_module("tempjax.models.perpetua")
 
 SYNTHETIC = 1e-5   # the tolerances of the reference file's README
 ROOM = 1e-3
@@ -126,3 +129,302 @@ def test_filters_match_the_original(ref, kind, family, mixture_of):
     check(loglik, ref[f"{key}_loglik"], valid=valid, what=f"{key} loglik")
     check(lower, lower_ref, valid=component, what=f"{key} llesum")
     check(evidence, evidence_ref, valid=component, what=f"{key} lcondev")
+
+
+# -- parts 4-5: Perpetua ------------------------------------------------------------------------
+
+
+def perpetua_model(ref, prefix, family, parameters):
+    """The model of the reference's settings `prefix` ("pp", "room") and priors `parameters`."""
+    weights = {kind: ref[f"{parameters}_{kind}_param_pi"] for kind in ("persistence", "emergence")}
+    priors = {kind: prior_of(ref, family, f"{parameters}_{kind}_param", weights[kind])
+              for kind in weights}
+    p_miss, p_false = ref[f"{prefix}_pm_pf"]
+    return tj.models.perpetua(priors["persistence"], priors["emergence"], P_M=p_miss,
+                              P_F=p_false, delta_low=ref[f"{prefix}_delta_low"],
+                              delta_high=ref[f"{prefix}_delta_high"], eps=ref[f"{prefix}_eps"],
+                              num_steps=int(ref[f"{prefix}_num_steps"]))
+
+
+def flatten(stats):
+    """[S, F, ...] leaves -> [S F, ...]."""
+    return jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), stats)
+
+
+@functools.partial(jax.jit, static_argnames=("families", "num_steps"))
+def run_perpetua(stats, detected, times, valid, families, num_steps):
+    """The states before the first and after every observation: leaves [S + 1, F, ...]."""
+    def step(stats, row):
+        stats = perpetua_module.observe(stats, families, num_steps, *row)
+        return stats, stats
+
+    _, states = jax.lax.scan(step, stats, (detected.T, times.T, valid.T))
+    return jax.tree_util.tree_map(lambda first, rest: jnp.concatenate([first[None], rest]),
+                                  stats, states)
+
+
+@functools.partial(jax.jit, static_argnames=("families", "num_steps", "chained"))
+def predict_states(stats, offsets, families, num_steps, chained):
+    belief, mode, weights = perpetua_module.predict_pairs(stats, families, offsets, num_steps,
+                                                          chained)
+    return belief, mode, weights, perpetua_module.best(belief, weights)
+
+
+def perpetua_states(model, detected, times, valid):
+    """Every state of a run ([S + 1] leading axis), for F = len(times) features."""
+    stats = model.init(len(times), initialization_time=0.0).stats
+    padded = len(stats.latest)
+    pad = ((0, padded - len(times)), (0, 0))
+    families = perpetua_module.Families(model.params["persistence"].family,
+                                        model.params["emergence"].family)
+    return run_perpetua(stats, jnp.asarray(np.pad(detected, pad)),
+                        jnp.asarray(np.pad(times, pad), jnp.float32),
+                        jnp.asarray(np.pad(valid, pad)), families,
+                        model.params["num_steps"]), families
+
+
+@pytest.mark.parametrize("family", ["exponential", "lognormal"])
+def test_perpetua_matches_the_original_on_synthetic_sequences(ref, family):
+    lengths, steps = ref["pp_len"], ref["pp_t"].shape[1]
+    valid = np.arange(steps) < lengths[:, None]
+    times = np.nan_to_num(ref["pp_t"], nan=0.0)
+    model = perpetua_model(ref, "pp", family, f"pp_{family}")
+    states, families = perpetua_states(model, ref["pp_detector"] == 1, times, valid)
+    num_steps, features = model.params["num_steps"], len(states.latest[0])
+    key = f"pp_{family}"
+    query = np.pad(times, ((0, features - len(times)), (0, 0))).T.reshape(-1)   # [S F]
+    before = jax.tree_util.tree_map(lambda a: a[:-1], states)
+    after = jax.tree_util.tree_map(lambda a: a[1:], states)
+    check = functools.partial(assert_close, atol=SYNTHETIC)
+    steps_first = (slice(None), slice(None, len(times)))
+
+    def reshaped(array):
+        # [S F, ...] -> [sequence, S, ...] of the real features
+        array = np.asarray(array).reshape((steps, features) + array.shape[1:])[steps_first]
+        return np.moveaxis(array, 0, 1)
+
+    pre = predict_states(flatten(before), jnp.asarray(query[:, None], jnp.float32), families,
+                         num_steps, False)
+    offsets = query[:, None] + ref["query_offsets"]
+    post = predict_states(flatten(after), jnp.asarray(offsets, jnp.float32), families,
+                          num_steps, True)
+    indep = predict_states(flatten(after), jnp.asarray(offsets, jnp.float32), families,
+                           num_steps, False)
+    for name, (belief, mode, weights, best_belief) in (("pre", pre), ("post", post),
+                                                      ("indep", indep)):
+        belief, mode, best_belief = reshaped(belief), reshaped(mode), reshaped(best_belief)
+        if name == "pre":
+            belief, mode, best_belief = belief[:, :, 0], mode[:, :, 0], best_belief[:, :, 0]
+            mask = valid
+        else:
+            mask = valid[..., None]
+        check(belief, ref[f"{key}_{name}_belief"], valid=mask[..., None], what=f"{key} {name}")
+        check(best_belief, ref[f"{key}_{name}_best"], valid=mask, what=f"{key} {name}_best")
+        np.testing.assert_array_equal(np.where(mask[..., None], mode, -1),
+                                      np.where(mask[..., None], ref[f"{key}_{name}_states"], -1))
+        weights = reshaped(weights)
+        expected = ref[f"{key}_{name}_weights"][:, :, 0] if name != "pre" else \
+            ref[f"{key}_{name}_weights"]
+        check(weights, expected, valid=valid[..., None], what=f"{key} {name}_weights")
+
+    def field(array):
+        return np.moveaxis(np.asarray(array)[steps_first], 0, 1)
+
+    np.testing.assert_array_equal(np.where(valid, field(after.mode), -1),
+                                  np.where(valid, ref[f"{key}_current_state"], -1))
+    np.testing.assert_array_equal(np.where(valid, field(after.switches), -1),
+                                  np.where(valid, ref[f"{key}_switch_counter"], -1))
+    check(field(after.latest), ref[f"{key}_last_observation_time"], valid=valid,
+          what="last_observation_time")
+    check(field(after.persistence.start), ref[f"{key}_pf_init_time"], valid=valid,
+          what="pf_init_time")
+    ef_start, ef_expected = field(after.emergence.start), ref[f"{key}_ef_init_time"]
+    np.testing.assert_array_equal(np.isinf(ef_start) & valid, np.isinf(ef_expected) & valid)
+    check(np.where(np.isinf(ef_start), 0, ef_start), np.where(np.isinf(ef_expected), 0,
+                                                              ef_expected),
+          valid=valid, what="ef_init_time")
+    for name, state in (("pf", after.persistence), ("ef", after.emergence)):
+        check(field(mixture.log_weights(flatten(state)).reshape(
+            state.pi.shape)), ref[f"{key}_{name}_log_tau"], valid=valid[..., None],
+              what=f"{name}_log_tau", rtol=LOG_RTOL)
+        check(field(state.pi), ref[f"{key}_{name}_pi"], valid=valid[..., None], what=f"{name}_pi")
+        check(field(state.log_likelihood), ref[f"{key}_{name}_loglik"], valid=valid,
+              what=f"{name}_loglik", rtol=LOG_RTOL)
+
+
+def room_case(ref, split, steps):
+    """(detected, times, valid) [8, steps] of a room split, padded to `steps` observations."""
+    counts = ref[f"room_{split}_n_obs"]
+    times = ref[f"room_{split}_obs_t"]
+    valid = np.arange(times.shape[1]) < counts[:, None]
+    pad = ((0, 0), (0, steps - times.shape[1]))
+    return (np.pad(ref[f"room_{split}_obs"] == 1, pad), np.pad(np.where(valid, times, 0.0), pad),
+            np.pad(valid, pad))
+
+
+def grid_calls(obs_times, counts, grid, size):
+    """The original's grid calls: grid points in [t_i, t_{i+1}) in one chained call from the
+    state after observation i (i = -1: the initial state). (feature, state index, queries [size],
+    the queries' grid indices, -1 padded) of each call."""
+    calls = []
+    for feature, (times, count) in enumerate(zip(obs_times, counts)):
+        after = np.searchsorted(times[:count], grid, side="right")   # state index (0: initial)
+        for index in np.unique(after):
+            points = np.flatnonzero(after == index)
+            assert len(points) <= size
+            calls.append((feature, index, np.pad(grid[points], (0, size - len(points)), mode="edge"),
+                          np.pad(points, (0, size - len(points)), constant_values=-1)))
+    return calls
+
+
+@pytest.mark.parametrize("split", ["test", "train"])
+def test_perpetua_matches_the_original_on_the_room_data(ref, split):
+    steps = max(ref["room_test_obs_t"].shape[1], ref["room_train_obs_t"].shape[1])
+    detected, times, valid = room_case(ref, split, steps)
+    model = perpetua_model(ref, "room", "exponential", "room")
+    states, families = perpetua_states(model, detected, times, valid)
+    num_steps, features = model.params["num_steps"], len(states.latest[0])
+    after = jax.tree_util.tree_map(lambda a: a[1:], states)
+    key = f"room_{split}"
+    real = valid[:, :ref[f"{key}_obs_t"].shape[1]]
+    width = real.shape[1]
+
+    def field(array):   # [S, F, ...] -> [landmark, observation, ...]
+        return np.moveaxis(np.asarray(array)[:width, :8], 0, 1)
+
+    np.testing.assert_array_equal(np.where(real, field(after.mode), -1),
+                                  np.where(real, ref[f"{key}_current_state"], -1))
+    np.testing.assert_array_equal(np.where(real, field(after.switches), -1),
+                                  np.where(real, ref[f"{key}_switch_counter"], -1))
+    query = np.pad(times, ((0, features - 8), (0, 0))).T.reshape(-1, 1)
+    belief, mode, weights, best_belief = predict_states(
+        flatten(after), jnp.asarray(query, jnp.float32), families, num_steps, False)
+
+    def per_observation(array):
+        array = np.asarray(array).reshape((steps, features) + array.shape[1:])
+        return field(array)
+
+    assert_close(per_observation(belief)[:, :, 0], ref[f"{key}_obs_belief"], ROOM,
+                 real[..., None], f"{key} obs_belief")
+    assert_close(per_observation(best_belief)[:, :, 0], ref[f"{key}_obs_best"], ROOM, real,
+                 f"{key} obs_best")
+    assert_close(per_observation(weights), ref[f"{key}_obs_weights"], ROOM, real[..., None],
+                 f"{key} obs_weights")
+    np.testing.assert_array_equal(np.where(real[..., None], per_observation(mode)[:, :, 0], -1),
+                                  np.where(real[..., None], ref[f"{key}_obs_states"], -1))
+    # The grid, called as the original's run_perpetua does.
+    grid = ref["room_grid_t"]
+    calls = grid_calls(ref[f"{key}_obs_t"], ref[f"{key}_n_obs"], grid, size=8)
+    batch = 8 * len(grid)
+    call_features, call_states, call_queries, call_points = (np.array(a) for a in zip(*calls))
+    padding = batch - len(calls)
+    take = np.pad(call_states, (0, padding)), np.pad(call_features, (0, padding))
+    stats = jax.tree_util.tree_map(lambda a: a[take], states)
+    queries = np.pad(call_queries, ((0, padding), (0, 0)), mode="edge")
+    belief, mode, weights, best_belief = predict_states(
+        stats, jnp.asarray(queries, jnp.float32), families, num_steps, True)
+    expected = {name: ref[f"{key}_grid_{name}"] for name in ("belief", "states", "best")}
+    got = {"belief": np.zeros((8, len(grid), 4)), "states": np.zeros((8, len(grid), 4), int),
+           "best": np.zeros((8, len(grid)))}
+    for row, (feature, points) in enumerate(zip(call_features, call_points)):
+        keep = points >= 0
+        got["belief"][feature, points[keep]] = np.asarray(belief[row])[keep]
+        got["states"][feature, points[keep]] = np.asarray(mode[row])[keep]
+        got["best"][feature, points[keep]] = np.asarray(best_belief[row])[keep]
+    everywhere = np.ones((8, len(grid)), bool)
+    assert_close(got["belief"], expected["belief"], ROOM, everywhere[..., None],
+                 f"{key} grid_belief")
+    assert_close(got["best"], expected["best"], ROOM, everywhere, f"{key} grid_best")
+    np.testing.assert_array_equal(got["states"], expected["states"])
+
+
+# -- learned priors ------------------------------------------------------------------------------
+
+
+def alternating_history(present, absent):
+    """Event history of features that alternate present / absent phases of the given durations
+    [F, R] (present first), observed at every change and half a second before it."""
+    features, phases = present.shape
+    durations = np.stack([present, absent], axis=2).reshape(features, -1)
+    changes = np.concatenate([np.zeros((features, 1)), np.cumsum(durations, axis=1)], axis=1)
+    times = np.stack([changes[:, :-1], changes[:, 1:] - 0.5], axis=2).reshape(features, -1)
+    states = np.tile(np.repeat([[1, 0]], 2, axis=0).T.reshape(-1), phases)[None]
+    states = np.repeat(np.where(states == 1, 1, 0), features, axis=0)
+    return tj.History.from_events(np.round(times * 2) / 2, states, origin=0)
+
+
+def test_fitting_recovers_the_priors_and_picks_the_component_count():
+    rng = np.random.default_rng(3)
+    phases = 1200
+    mixed = rng.random((2, phases)) < 0.5
+    present = np.where(mixed, rng.exponential(60.0, (2, phases)),
+                       rng.exponential(6000.0, (2, phases))) + 1.0
+    absent = rng.exponential(900.0, (2, phases)) + 1.0
+    history = alternating_history(present, absent)
+    model = tj.models.fit_perpetua(history, "exponential", max_components=3, num_steps=1)
+    persistence, emergence = model.params["persistence"], model.params["emergence"]
+    # Two components for the mixture of presence times, one for the absence times.
+    assert ((persistence.weights > 0.05).sum(axis=1) == 2).all()
+    assert ((emergence.weights > 0).sum(axis=1) == 1).all()
+    order = np.argsort(-np.where(persistence.weights > 0, persistence.first, 0), axis=1)
+    rates = np.take_along_axis(persistence.first, order, axis=1)[:, :2]
+    weights = np.take_along_axis(persistence.weights, order, axis=1)[:, :2]
+    np.testing.assert_allclose(rates, [[1 / 61, 1 / 6001]] * 2, rtol=0.2)
+    np.testing.assert_allclose(weights, 0.5, atol=0.08)
+    np.testing.assert_allclose(emergence.first[:, 0], 1 / 901, rtol=0.1)
+    # tj.fit on the history gives a ready model.
+    state = tj.fit(model, history)
+    last = history.times[history.mask].max()
+    scores = np.asarray(model.predict(state, [last, last + 1e5]))
+    assert np.isfinite(scores).all() and scores.shape == (2, 2)
+
+
+@pytest.mark.parametrize("family, first, second", [("lognormal", 6.0, 0.7),
+                                                   ("weibull", 1.8, 1500.0)])
+def test_fitting_recovers_lognormal_and_weibull_priors(family, first, second):
+    rng = np.random.default_rng(4)
+    phases = 1500
+    durations = (rng.lognormal(first, second, (1, phases)) if family == "lognormal"
+                 else second * rng.weibull(first, (1, phases)))
+    from tempjax.models._prior_fit import fit_priors
+    censored = np.zeros((1, phases), bool)
+    prior = fit_priors(family, durations, censored, np.ones((1, phases), bool), 2)
+    assert prior.weights[0, 0] == 1.0   # BIC: one component
+    np.testing.assert_allclose([prior.first[0, 0], prior.second[0, 0]], [first, second],
+                               rtol=0.06)
+
+
+def test_phases_of_a_history():
+    from tempjax.models._prior_fit import phase_durations
+    states = np.array([[1, 1, 0, 0, 1, 0], [0, 0, 0, 0, 0, 0]])
+    times = np.array([[0.0, 10.0, 20.0, 30.0, 50.0, 0.0], [5.0, 6.0, 7.0, 8.0, 0.0, 0.0]])
+    mask = np.array([[1, 1, 1, 1, 1, 0], [1, 1, 1, 1, 0, 0]], bool)
+    durations, present, censored, valid = phase_durations(states, times, mask)
+    np.testing.assert_allclose(durations[0], [15.0, 25.0, 10.0])
+    np.testing.assert_array_equal(present[0], [True, False, True])
+    np.testing.assert_array_equal(censored[0], [False, False, True])
+    np.testing.assert_allclose(durations[1, :1], [3.0])
+    np.testing.assert_array_equal(valid, [[1, 1, 1], [1, 0, 0]])
+
+
+# -- parameter checks ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: tj.models.exponential_prior(0.0), r"rate = 0.0"),
+    (lambda: tj.models.exponential_prior([1e-3, -1e-4]), r"rate\[1\] = -0.0001"),
+    (lambda: tj.models.lognormal_prior(7.0, 0.0), r"log_std = 0.0"),
+    (lambda: tj.models.weibull_prior(-1.0, 10.0), r"shape = -1.0"),
+    (lambda: tj.models.weibull_prior(1.0, 0.0), r"scale = 0.0"),
+    (lambda: tj.models.exponential_prior([1e-3, 1e-4], [0.5, 1.5]), r"weights\[1\] = 1.5"),
+    (lambda: tj.models.exponential_prior([1e-3, 1e-4], [0.5, 0.6]), r"sum to"),
+    (lambda: tj.models.perpetua(delta_low=0.6, delta_high=0.4), r"delta_low = 0.6"),
+    (lambda: tj.models.perpetua(num_steps=0), r"num_steps = 0"),
+    (lambda: tj.models.perpetua(eps=-0.5), r"eps = -0.5"),
+    (lambda: tj.models.emergence(P_M=2.0), r"P_M = 2.0"),
+    (lambda: tj.models.fit_perpetua(alternating_history(np.ones((1, 2)), np.ones((1, 2))),
+                                    max_components=0), r"max_components = 0"),
+])
+def test_bad_parameters_name_the_parameter_and_value(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()

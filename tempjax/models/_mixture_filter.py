@@ -152,6 +152,11 @@ class MixtureStats(NamedTuple):
     p_miss: jax.Array
     p_false: jax.Array
 
+    @property
+    def latest(self):
+        """Time of each feature's latest observation (what the time-order check reads)."""
+        return self.filter.latest
+
 
 def filter_model(name: str, prior: SurvivalPrior, P_M, P_F, emergence: bool,  # noqa: N803
                  check) -> TemporalModel:

@@ -35,8 +35,7 @@ register(ModelSpec(
     "emergence", emergence,
     options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
              Option("P_F", number_or_numbers, "probability of detecting an absent feature")),
-    examples={"emergence_mixture_exponential": {},
-              "emergence_single_lognormal": {"prior": lognormal_prior(11.0, 1.0)},
+    examples={"emergence_single_lognormal": {"prior": lognormal_prior(11.0, 1.0)},
               "emergence_mixture_weibull": {
                   "prior": weibull_prior([0.8, 2.0], [3600.0, 86400.0], [0.3, 0.7]),
                   "P_M": 0.2, "P_F": 0.05}},

@@ -28,14 +28,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks
+from ..history import History
 from . import _mixture_filter as mixture
 from ._mixture_filter import FilterState, Prior
-from ._survival import SurvivalPrior, as_prior, exponential_prior
-from .base import Kernel, TemporalModel, make_model
+from ._prior_fit import fit_priors, phase_durations
+from ._survival import SurvivalPrior, as_prior, check_family, exponential_prior
+from .base import Kernel, ModelState, TemporalModel, make_model
 from .persistence import _check_time_order, _parameter, _probability
 from .registry import ModelSpec, Option, flag, integer, number, number_or_numbers, register
 
-__all__ = ["perpetua"]
+__all__ = ["perpetua", "fit_perpetua"]
 
 
 class PerpetuaStats(NamedTuple):
@@ -221,32 +223,40 @@ def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, 
                           switches=switches, latest=jnp.where(valid, time, stats.latest))
 
 
+def _init(num_features, start, persistence_first, persistence_second, persistence_pi,
+         emergence_first, emergence_second, emergence_pi, p_miss, p_false, delta_low,
+         delta_high, eps):
+    del num_features
+    infinite = jnp.full_like(start, jnp.inf)
+    return PerpetuaStats(
+        mixture.fresh_filter(start, persistence_pi), mixture.fresh_filter(infinite,
+                                                                           emergence_pi),
+        Prior(persistence_first, persistence_second), Prior(emergence_first,
+                                                            emergence_second),
+        persistence_pi, emergence_pi, jnp.ones(start.shape, jnp.int32),
+        jnp.ones(start.shape, jnp.int32), start, p_miss, p_false, delta_low, delta_high, eps)
+
+
+def _update(stats: PerpetuaStats, obs, families: Families, num_steps: int):
+    def step(stats, row):
+        times, valid, states = row
+        if obs.group is not None:
+            times, valid = times[obs.group], valid[obs.group]
+        return observe(stats, families, num_steps, states == 1, times, valid), None
+
+    stats, _ = jax.lax.scan(step, stats, (obs.times.T, obs.mask.T, obs.states.T))
+    return stats
+
+
+@functools.lru_cache(maxsize=None)
+def _updater(families: Families, num_steps: int):
+    # One object per configuration: kernels that differ only in `chained` share its compiled code.
+    return functools.partial(_update, families=families, num_steps=num_steps)
+
+
 @functools.lru_cache(maxsize=None)
 def _kernel(families: Families, num_steps: int, chained: bool) -> Kernel:
     """The kernel of one (prior families, num_steps, chained): every other parameter is state."""
-
-    def init(num_features, start, persistence_first, persistence_second, persistence_pi,
-             emergence_first, emergence_second, emergence_pi, p_miss, p_false, delta_low,
-             delta_high, eps):
-        del num_features
-        infinite = jnp.full_like(start, jnp.inf)
-        return PerpetuaStats(
-            mixture.fresh_filter(start, persistence_pi), mixture.fresh_filter(infinite,
-                                                                               emergence_pi),
-            Prior(persistence_first, persistence_second), Prior(emergence_first,
-                                                                emergence_second),
-            persistence_pi, emergence_pi, jnp.ones(start.shape, jnp.int32),
-            jnp.ones(start.shape, jnp.int32), start, p_miss, p_false, delta_low, delta_high, eps)
-
-    def update(stats: PerpetuaStats, obs):
-        def step(stats, row):
-            times, valid, states = row
-            if obs.group is not None:
-                times, valid = times[obs.group], valid[obs.group]
-            return observe(stats, families, num_steps, states == 1, times, valid), None
-
-        stats, _ = jax.lax.scan(step, stats, (obs.times.T, obs.mask.T, obs.states.T))
-        return stats
 
     def predict(stats: PerpetuaStats, offsets):
         # A feature not started yet predicts as one started at the query time.
@@ -261,7 +271,7 @@ def _kernel(families: Families, num_steps: int, chained: bool) -> Kernel:
         belief, _, weights = predict_pairs(stats, families, queries, num_steps, chained)
         return best(belief, weights)
 
-    return Kernel(init, update, predict)
+    return Kernel(_init, _updater(families, num_steps), predict)
 
 
 def perpetua(persistence: SurvivalPrior = exponential_prior([1 / 3600, 1 / 86400], [0.6, 0.4]),
@@ -327,6 +337,33 @@ def perpetua(persistence: SurvivalPrior = exponential_prior([1 / 3600, 1 / 86400
     return make_model("perpetua", params, kernel, _check_time_order, init_options)
 
 
+def fit_perpetua(history: History, family: str = "exponential", max_components: int = 2,
+                 **settings) -> TemporalModel:
+    """A Perpetua model whose priors are learned from `history`: per feature, mixtures of
+    `family` ("exponential", "lognormal" or "weibull") fitted to the durations of its presence
+    phases (persistence prior) and absence phases (emergence prior), with 1..max_components
+    components chosen by BIC (see `tempjax.models._prior_fit`). `settings`: the other parameters
+    of `perpetua` (P_M, P_F, delta_low, ...). Then `tj.fit(model, history)` filters the history.
+    """
+    if not isinstance(history, History):
+        raise TypeError(f"history must be a tempjax History, got {type(history).__name__}")
+    check_family(family)
+    if isinstance(max_components, bool) or not isinstance(max_components, (int, np.integer)) \
+            or max_components < 1:
+        raise ValueError(f"max_components = {max_components!r} must be an integer >= 1")
+    unknown = sorted(set(settings) - {"P_M", "P_F", "delta_low", "delta_high", "eps",
+                                      "num_steps", "chained"})
+    if unknown:
+        raise TypeError(f"fit_perpetua got an unexpected parameter {unknown[0]!r}")
+    _check_time_order(ModelState(None, None, history.num_features), history)
+    obs = history.observations()
+    durations, present, censored, valid = phase_durations(history.states, obs.feature_times,
+                                                          obs.feature_mask)
+    priors = {name: fit_priors(family, durations, censored, valid & kind, int(max_components))
+              for name, kind in (("persistence", present), ("emergence", ~present))}
+    return perpetua(priors["persistence"], priors["emergence"], **settings)
+
+
 register(ModelSpec(
     "perpetua", perpetua,
     options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
@@ -337,7 +374,7 @@ register(ModelSpec(
              Option("num_steps", integer, "refinement of the switching simulation"),
              Option("chained", flag, "predict the query times of a call as one path")),
     examples={"perpetua": {"num_steps": 2},
-              "perpetua_chained": {"num_steps": 1, "chained": True, "eps": 0.2}},
+              "perpetua_chained": {"num_steps": 2, "chained": True, "eps": 0.2}},
     invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"delta_low": 0.9, "delta_high": 0.5},
              {"delta_low": 0.5, "delta_high": 0.5}, {"eps": 1.2}, {"num_steps": 0},
              {"delta_high": float("nan")}),

@@ -39,8 +39,6 @@ register(ModelSpec(
     options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
              Option("P_F", number_or_numbers, "probability of detecting an absent feature")),
     examples={"persistence_mixture_exponential": {},
-              "persistence_mixture_lognormal": {
-                  "prior": lognormal_prior([9.0, 12.0], [1.0, 0.5], [0.6, 0.4])},
               "persistence_single_weibull": {"prior": weibull_prior(1.5, 86400.0),
                                              "P_M": 0.2, "P_F": 0.05}},
     invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"P_M": [0.1, 2.0]}),
