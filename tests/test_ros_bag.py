@@ -337,3 +337,19 @@ def test_without_rosbags_the_commands_name_the_extra(tmp_path, capsys, monkeypat
                  "--odometry", "/odom", "--spacing", "1", "--out", str(tmp_path / "set")])
     error = capsys.readouterr().err
     assert code == 2 and "pip install 'tempjax[ros]'" in error and error.count("\n") == 1
+
+
+def test_places_beyond_the_shortest_session_are_reported(tmp_path, route, capsys):
+    write_route_bag(tmp_path / "long.bag", list(route[:, 0]))
+    write_route_bag(tmp_path / "short.bag", list(route[:2, 1]), start_ns=START + DAY_NS)
+    out = tmp_path / "set"
+    assert main(["import-bag", str(tmp_path / "short.bag"), str(tmp_path / "long.bag"),
+                 "--images", "/camera/image", "--odometry", "/odom", "--spacing", "1", "--out",
+                 str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "session 01: " in printed and "long.bag" in printed.splitlines()[0]
+    assert "3 places (1 beyond the shortest session not written)" in printed
+    assert sorted(path.name for path in (out / "images").iterdir()) == [
+        "0101.png", "0102.png", "0201.png", "0202.png"]
+    described = json.loads((out / "bag_import.json").read_text())["sessions"]
+    assert [(len(s["places"]), s["places_written"]) for s in described] == [(3, 2), (2, 2)]

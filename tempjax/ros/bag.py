@@ -155,40 +155,44 @@ def import_bags(bags: Sequence, out, images: str, spacing: float, odometry: str 
             sessions.append({"session": number, "bag": str(bag), "time": places[0]["time"],
                              "images_read": counter(), "places": places,
                              "seconds": time.perf_counter() - started})
-        times = [session["time"] for session in sessions]
-        for earlier, later in zip(sessions, sessions[1:]):
-            if later["time"] <= earlier["time"]:
-                raise ValueError(f"{later['bag']}: its first placed image ({later['time']:.3f} s) "
-                                 f"is not after that of {earlier['bag']} "
-                                 f"({earlier['time']:.3f} s); sessions must be recorded at "
-                                 "different times")
-        common = min(len(session["places"]) for session in sessions)
-        if format == "traversals":
-            for session in sessions:
-                for extra in session["places"][common:]:
-                    (folder / "images" / f"{session['session']:02d}{extra['place']:02d}.png"
-                     ).unlink()
-            (folder / "session_times.txt").write_text(
-                "".join(f"{value:.3f}\n" for value in times), encoding="utf-8")
-            if assume_aligned:
-                (folder / "ground_truth").mkdir()
-                np.savetxt(folder / "ground_truth" / "angles.txt",
-                           np.zeros((common, len(sessions))), fmt="%g")
-        written = common if format == "traversals" else None
-        description = {
+        written = _finish(folder, sessions, format, assume_aligned, description={
             "format": format, "images_topic": images, "odometry_topic": odometry,
             "distance_topic": distance, "spacing": spacing,
             "ground_truth": ("zero offsets, assumed by the user (assume_aligned)" if assume_aligned
                              else "none"),
-            "features": settings._asdict() if format == "local-maps" else None,
-            "sessions": [{key: session[key] for key in ("session", "bag", "time", "images_read",
-                                                        "places")}
-                         | {"places_written": written or len(session["places"])}
-                         for session in sessions]}
-        (folder / MARKER).write_text(json.dumps(description, indent=1), encoding="utf-8")
-    return [SessionSummary(s["session"], Path(s["bag"]), s["time"], len(s["places"]),
-                           written or len(s["places"]), s["images_read"], s["seconds"])
-            for s in sessions]
+            "features": settings._asdict() if format == "local-maps" else None})
+    return [SessionSummary(s["session"], Path(s["bag"]), s["time"], len(s["places"]), count,
+                           s["images_read"], s["seconds"]) for s, count in zip(sessions, written)]
+
+
+def _finish(folder: Path, sessions: list, format: str, assume_aligned: bool,
+            description: dict) -> list[int]:
+    """Check the sessions' times, write the tables beside the images (in the traversals layout
+    only the places every session reached stay) and bag_import.json; the places written of each
+    session."""
+    for earlier, later in zip(sessions, sessions[1:]):
+        if later["time"] <= earlier["time"]:
+            raise ValueError(f"{later['bag']}: its first placed image ({later['time']:.3f} s) is "
+                             f"not after that of {earlier['bag']} ({earlier['time']:.3f} s); "
+                             "sessions must be recorded at different times")
+    written = [len(session["places"]) for session in sessions]
+    if format == "traversals":
+        common = min(written)
+        for session in sessions:
+            for extra in session["places"][common:]:
+                (folder / "images" / f"{session['session']:02d}{extra['place']:02d}.png").unlink()
+        (folder / "session_times.txt").write_text(
+            "".join(f"{session['time']:.3f}\n" for session in sessions), encoding="utf-8")
+        if assume_aligned:
+            (folder / "ground_truth").mkdir()
+            np.savetxt(folder / "ground_truth" / "angles.txt",
+                       np.zeros((common, len(sessions))), fmt="%g")
+        written = [common] * len(sessions)
+    description["sessions"] = [
+        {key: session[key] for key in ("session", "bag", "time", "images_read", "places")}
+        | {"places_written": count} for session, count in zip(sessions, written)]
+    (folder / MARKER).write_text(json.dumps(description, indent=1), encoding="utf-8")
+    return written
 
 
 class _Writes:
