@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from tempjax.evaluation.statistics import cdf, domination, paired_tests
+from tempjax.evaluation.statistics import (against_reference, bootstrap_interval, cdf, domination,
+                                          holm, paired_tests)
 
 
 def test_paired_tests_agree_with_scipy():
@@ -77,3 +78,55 @@ def test_bad_values(values, message):
 def test_domination_needs_a_square_matrix():
     with pytest.raises(ValueError, match="square"):
         domination(np.zeros((2, 3), bool))
+
+
+def test_holm_against_a_hand_computation():
+    # m = 5; sorted p: 0.001 0.01 0.02 0.04 0.3 -> x5 x4 x3 x2 x1 = 0.005 0.04 0.06 0.08 0.3,
+    # then the running maximum (already increasing); back in the given order.
+    adjusted = holm([0.04, 0.001, 0.3, 0.02, 0.01])
+    np.testing.assert_allclose(adjusted, [0.08, 0.005, 0.3, 0.06, 0.04])
+    # The running maximum: sorted 0.01 0.011 0.5 -> 0.03 0.022 0.5 -> 0.03 0.03 0.5; capped at 1.
+    np.testing.assert_allclose(holm([0.5, 0.011, 0.01]), [0.5, 0.03, 0.03])
+    np.testing.assert_allclose(holm([0.6, 0.7]), [1.0, 1.0])
+    # A NaN counts in m (here 3) and stays NaN.
+    adjusted = holm([0.01, np.nan, 0.02])
+    np.testing.assert_allclose(adjusted[[0, 2]], [0.03, 0.04])
+    assert np.isnan(adjusted[1])
+    with pytest.raises(ValueError, match=r"pvalues\[1\] = 1.5 is not a probability"):
+        holm([0.1, 1.5])
+
+
+def test_bootstrap_interval_is_seeded_and_holds_the_mean():
+    rng = np.random.default_rng(3)
+    differences = rng.normal(size=(4, 150)) + np.array([0.0, 0.5, -1.0, 3.0])[:, None]
+    low, high = bootstrap_interval(differences, seed=7)
+    again = bootstrap_interval(differences, seed=7)
+    np.testing.assert_array_equal(low, again[0])
+    np.testing.assert_array_equal(high, again[1])
+    means = differences.mean(axis=1)
+    assert np.all(low < means) and np.all(means < high)
+    # About the normal theory's width: 2 x 1.96 sigma / sqrt(N).
+    width = 2 * 1.96 * differences.std(axis=1, ddof=1) / np.sqrt(150)
+    np.testing.assert_allclose(high - low, width, rtol=0.15)
+    narrow = bootstrap_interval(differences, confidence=0.5, seed=7)
+    assert np.all(narrow[0] > low) and np.all(narrow[1] < high)
+
+
+def test_against_reference_corrects_for_the_number_of_configurations():
+    rng = np.random.default_rng(4)
+    base = rng.normal(size=60)
+    shift = np.array([0.0, -0.8, 0.0, 0.35, 0.9])
+    values = base + shift[:, None] + rng.normal(scale=0.8, size=(5, 60))
+    values[2] = values[0]  # identical to the reference: no test
+    result = against_reference(values, alpha=0.05)
+    raw = np.array([np.nan] + [scipy.stats.ttest_rel(values[i], values[0]).pvalue
+                               for i in (1, 2, 3, 4)])
+    np.testing.assert_allclose(result.pvalue[[1, 3, 4]], raw[[1, 3, 4]], rtol=1e-12)
+    assert np.isnan(result.pvalue[0]) and np.isnan(result.pvalue[2])
+    np.testing.assert_allclose(result.adjusted[1:], holm(raw[1:]))
+    np.testing.assert_allclose(result.difference, (values - values[0]).mean(axis=1))
+    assert result.better.tolist() == [False, True, False, False, False]
+    assert result.worse[4] and not result.worse[2]
+    # Higher is better: the verdicts swap.
+    flipped = against_reference(values, lower_is_better=False)
+    assert flipped.worse[1] and flipped.better[4]

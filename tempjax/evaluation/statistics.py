@@ -90,7 +90,7 @@ def holm(pvalues) -> np.ndarray:
     inside = np.isnan(flat) | ((flat >= 0) & (flat <= 1))
     if not inside.all():
         index = int(np.flatnonzero(~inside)[0])
-        raise ValueError(f"pvalues[{index}] = {flat[index]!r} is not a probability")
+        raise ValueError(f"pvalues[{index}] = {float(flat[index])!r} is not a probability")
     count = flat.size
     order = np.argsort(np.where(np.isnan(flat), np.inf, flat), kind="stable")
     scaled = np.minimum(1.0, (count - np.arange(count)) * np.nan_to_num(flat[order], nan=1.0))
