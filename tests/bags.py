@@ -10,14 +10,16 @@ DAY_NS = 86400 * 10**9
 
 def write_route_bag(path, images, storage="rosbag1", start_ns=1_700_000_000 * 10**9,
                     frames_per_place=4, spacing=1.0, source="odometry", encoding="mono8",
-                    compressed=False, distance_type="std_msgs/msg/Float32", origin=(3.0, -2.0)):
+                    compressed=False, distance_type="std_msgs/msg/Float32", origin=(3.0, -2.0),
+                    chunk_compression=None):
     """Write a bag of a robot driving straight along `images` (one per place, [H, W] uint8).
 
     Every place spans `spacing` metres, crossed in `frames_per_place` frames 0.1 s apart; each
     frame is that place's image on /camera/image (sensor_msgs/Image in `encoding`, or a PNG
     CompressedImage), preceded 1 ms earlier by the robot's position (/odom, nav_msgs/Odometry,
     from `origin` along x) or travelled distance (/distance, `distance_type`). The first frame
-    of place L is the first at (L - 1) x spacing metres. Returns the frames' header stamps [ns].
+    of place L is the first at (L - 1) x spacing metres. chunk_compression: 'lz4' or 'bz2' for
+    the chunks of a ROS 1 bag (`rosbag record --lz4|--bz2`). Returns the frames' stamps [ns].
     """
     from rosbags.typesys import Stores, get_typestore
 
@@ -29,7 +31,10 @@ def write_route_bag(path, images, storage="rosbag1", start_ns=1_700_000_000 * 10
     image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
     pose_type = "nav_msgs/msg/Odometry" if source == "odometry" else distance_type
     stamps = []
-    with _writer(path, storage) as writer:
+    writer = _writer(path, storage)
+    if chunk_compression is not None:
+        writer.set_compression(getattr(type(writer).CompressionFormat, chunk_compression.upper()))
+    with writer:
         camera = writer.add_connection("/camera/image", image_type, typestore=store)
         pose = writer.add_connection("/odom" if source == "odometry" else "/distance", pose_type,
                                      typestore=store)

@@ -353,3 +353,15 @@ def test_places_beyond_the_shortest_session_are_reported(tmp_path, route, capsys
         "0101.png", "0102.png", "0201.png", "0202.png"]
     described = json.loads((out / "bag_import.json").read_text())["sessions"]
     assert [(len(s["places"]), s["places_written"]) for s in described] == [(3, 2), (2, 2)]
+
+
+@pytest.mark.parametrize("compression", ["lz4", "bz2"])
+def test_compressed_ros1_chunks(tmp_path, route, compression):
+    bag = tmp_path / "recorded.bag"
+    write_route_bag(bag, list(route[:, 2]), chunk_compression=compression, encoding="bgr8")
+    import_bags([bag], tmp_path / "set", images="/camera/image", odometry="/odom", spacing=1.0,
+                show_progress=False)
+    for place in range(3):
+        np.testing.assert_array_equal(
+            cv2.imread(str(tmp_path / "set" / "images" / f"01{place + 1:02d}.png"), 0),
+            route[place, 2])
