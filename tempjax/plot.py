@@ -51,20 +51,38 @@ def deviation_cdf(deviations, labels, highlight=(), baseline: int | None = 0,
     return figure
 
 
-def bars(values, labels, ylabel: str, baseline: int | None = 0, title: str = ""):
-    """One bar per configuration, in the given order; the baseline's bar and level in black."""
+def bars(values, labels, ylabel: str, baseline: int | None = 0, title: str = "",
+         horizontal: bool = False):
+    """One bar per configuration, in the given order; the baseline's bar and level in black.
+
+    horizontal: bars from top to bottom with the labels beside them, readable for long labels
+    (`ylabel` then names the value axis, along the bottom).
+    """
     values = np.asarray(values, np.float64)
-    figure = _figure((max(6.0, 0.22 * len(values) + 2), 5))
-    axes = figure.subplots()
     colours = ["0.15" if i == baseline else "tab:blue" for i in range(len(values))]
-    axes.bar(np.arange(len(values)), values, color=colours)
-    if baseline is not None:
-        axes.axhline(values[baseline], color="black", linewidth=0.8, linestyle="--")
-    axes.set_xticks(np.arange(len(values)))
-    axes.set_xticklabels(labels, rotation=90, fontsize=6)
-    axes.set_xlim(-0.6, len(values) - 0.4)
-    axes.set_ylabel(ylabel)
-    axes.set_title(title)
-    axes.grid(axis="y", alpha=0.3)
+    positions = np.arange(len(values))
+    if horizontal:
+        figure = _figure((8, max(3.0, 0.28 * len(values) + 1.5)))
+        axes = figure.subplots()
+        axes.barh(positions, values, color=colours)
+        if baseline is not None:
+            axes.axvline(values[baseline], color="black", linewidth=0.8, linestyle="--")
+        axes.set_yticks(positions)
+        axes.set_yticklabels(labels, fontsize=8)
+        axes.set_ylim(len(values) - 0.4, -0.6)  # the first value on top
+        axes.set_xlabel(ylabel)
+        axes.grid(axis="x", alpha=0.3)
+    else:
+        figure = _figure((max(6.0, 0.22 * len(values) + 2), 5))
+        axes = figure.subplots()
+        axes.bar(positions, values, color=colours)
+        if baseline is not None:
+            axes.axhline(values[baseline], color="black", linewidth=0.8, linestyle="--")
+        axes.set_xticks(positions)
+        axes.set_xticklabels(labels, rotation=90, fontsize=6)
+        axes.set_xlim(-0.6, len(values) - 0.4)
+        axes.set_ylabel(ylabel)
+        axes.grid(axis="y", alpha=0.3)
+    axes.set_title(title, fontsize=10)
     figure.tight_layout()
     return figure

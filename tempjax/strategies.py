@@ -57,21 +57,62 @@ def n_best(scores, n, groups=None, num_groups=None) -> jax.Array:
     return batch.restore(_n_best(batch.scores, n.reshape(-1), batch.groups, batch.num_groups))
 
 
-def quantile(scores, p, groups=None, num_groups=None) -> jax.Array:
-    """The features whose score is >= the p-quantile of their map's scores (p = the fraction
-    discarded; ties are kept).
+def quantile(scores, p, groups=None, num_groups=None, ties: str = "keep", response=None
+             ) -> jax.Array:
+    """The features of every map at or above its p-quantile (p = the fraction discarded).
 
-    The p-quantile is numpy's default ('linear'): with the map's s scores in ascending order x_0..,
-    h = p (s - 1) and q = x_floor(h) + (h - floor(h)) (x_ceil(h) - x_floor(h)). As q > x_floor(h)
-    whenever x_ceil(h) > x_floor(h), `score >= q` is exactly `score >= x_ceil(h)`, which is what is
+    ties='keep' (the thesis' rule): every score >= the p-quantile of its map's scores, ties kept,
+    so a map whose scores mostly tie keeps almost all of them. The p-quantile is numpy's default
+    ('linear'): with the map's s scores in ascending order x_0.., h = p (s - 1) and
+    q = x_floor(h) + (h - floor(h)) (x_ceil(h) - x_floor(h)). As q > x_floor(h) whenever
+    x_ceil(h) > x_floor(h), `score >= q` is exactly `score >= x_ceil(h)`, which is what is
     computed (no interpolation rounding). h within a relative 1e-6 of an integer counts as that
     integer (so p = 0.7 of 11 scores is x_7 as in exact arithmetic, not x_8 as float rounding of
     0.7 x 10 would give). Interpolating from x_floor(h) = -inf gives q = -inf (numpy gives NaN or
-    -inf there). `p`: a float in [0, 1], or floats of the leading shape of `scores`.
+    -inf there).
+
+    ties='break': exactly ceil((1 - p) s) features of a map of s (the product within a relative
+    1e-6 of an integer counts as that integer), the highest scores; equal scores are ordered by
+    `response` (higher first; e.g. the detector response of each keypoint, [F] or the shape of
+    `scores`), then by the index (lower first).
+
+    `p`: a float in [0, 1], or floats of the leading shape of `scores`.
     """
+    if ties not in QUANTILE_TIES:
+        raise ValueError(f"ties must be one of {QUANTILE_TIES}, got {ties!r}")
+    if ties == "keep" and response is not None:
+        raise ValueError("response orders ties only with ties='break'")
     batch = _Batch.of(scores, groups, num_groups)
     p = _probability_parameter("p", p, batch.leading)
-    return batch.restore(_quantile(batch.scores, p.reshape(-1), batch.groups, batch.num_groups))
+    if ties == "keep":
+        return batch.restore(_quantile(batch.scores, p.reshape(-1), batch.groups,
+                                       batch.num_groups))
+    if response is not None:
+        batch = _Batch.of(_tie_keys(scores, response), groups, num_groups)
+    return batch.restore(_quantile_count(batch.scores, p.reshape(-1), batch.groups,
+                                         batch.num_groups))
+
+
+QUANTILE_TIES = ("keep", "break")
+
+
+def _tie_keys(scores, response) -> jax.Array:
+    """float32 [..., F] keys of the order (score, response, -index) within each row: the rank of
+    every feature among its row (exact below 2**24 features)."""
+    array = jnp.asarray(scores, jnp.float32)
+    width = array.shape[-1]
+    if _checks.is_concrete(response):
+        response = _checks.as_numeric("response", response)
+        _checks.check_finite("response", response)
+    try:
+        response = jnp.broadcast_to(jnp.asarray(response, jnp.float32), array.shape)
+    except ValueError:
+        raise ValueError(f"response must have shape [F] = ({width},) or the shape of scores "
+                         f"{tuple(array.shape)}, got {tuple(np.shape(response))}") from None
+    rows = array.reshape(-1, width)
+    later = jnp.broadcast_to(-jnp.arange(width), rows.shape)
+    order = jnp.lexsort((later, response.reshape(-1, width), rows), axis=-1)
+    return jnp.argsort(order, axis=-1).astype(jnp.float32).reshape(array.shape)
 
 
 def monte_carlo(scores, n, key, groups=None, num_groups=None, eps: float = DEFAULT_EPS
@@ -125,6 +166,11 @@ def _quantile(scores, p, groups, num_groups):
     return _dispatch(partial(_quantile_with, num_groups=num_groups), scores, p, groups)
 
 
+@partial(jax.jit, static_argnums=3)
+def _quantile_count(scores, p, groups, num_groups):
+    return _dispatch(partial(_quantile_count_with, num_groups=num_groups), scores, p, groups)
+
+
 @partial(jax.jit, static_argnums=(4, 5))
 def _monte_carlo(scores, n, key, groups, num_groups, eps):
     return _dispatch(partial(_monte_carlo_with, num_groups=num_groups, eps=eps), scores, n, key,
@@ -148,6 +194,16 @@ def _quantile_with(kernels: _Kernels, scores, p, groups, num_groups):
     segments = _segments(kernels, scores.shape, groups, num_groups)
     want = _quantile_want(scores, p, segments)
     return kernels.keep(scores, segments, want, True).reshape(scores.shape)
+
+
+def _quantile_count_with(kernels: _Kernels, scores, p, groups, num_groups):
+    segments = _segments(kernels, scores.shape, groups, num_groups)
+    kept = (1.0 - p[:, None]) * segments.sizes.astype(jnp.float32)
+    nearest = jnp.round(kept)
+    snapped = jnp.abs(kept - nearest) <= 1e-6 * jnp.maximum(nearest, 1.0)
+    want = jnp.minimum(jnp.where(snapped, nearest, jnp.ceil(kept)).astype(jnp.int32),
+                       segments.sizes)
+    return kernels.keep(scores, segments, want, False).reshape(scores.shape)
 
 
 def _monte_carlo_with(kernels: _Kernels, scores, n, key, groups, num_groups, eps):

@@ -447,3 +447,61 @@ def test_traced_input_is_checked_for_its_shapes():
     # Concrete groups of traced scores are checked in full.
     with pytest.raises(ValueError, match=r"groups\[2\] = 5 is outside \[0, 3\)"):
         jax.jit(lambda s: S.n_best(s, 1, np.array([0, 1, 5]), num_groups=3))(good)
+
+
+# -- quantile with ties broken ----------------------------------------------------------------
+
+def reference_quantile_count(scores, p, groups, response):
+    """ceil((1 - p) s) features per map of s: by score, then response, then the lower index."""
+    keep = np.zeros(len(scores), bool)
+    for group in np.unique(groups):
+        members = np.flatnonzero(groups == group)
+        count = math.ceil(round((1 - p) * len(members), 6))
+        ranked = sorted(members, key=lambda i: (-scores[i], -response[i], i))
+        keep[ranked[:count]] = True
+    return keep
+
+
+@pytest.mark.parametrize("kind", ["jax", "cpp"])
+def test_quantile_with_ties_broken_keeps_exactly_its_share(kind):
+    if kind == "cpp" and not _native.available():
+        pytest.skip("the C++ kernels are not loaded (not built, or TEMPJAX_NATIVE=0)")
+    rng = np.random.default_rng(5)
+    groups = rng.integers(0, 7, 400).astype(np.int32)
+    # Mostly tied scores (features never seen score alike), a few distinct ones.
+    scores = np.where(rng.random(400) < 0.8, 0.5, rng.random(400)).astype(np.float32)
+    response = rng.integers(0, 4, 400).astype(np.float32)  # ties in the response too
+    for p in (0.25, 0.5, 0.7, 0.75, 0.0, 1.0):
+        batch = S._Batch.of(S._tie_keys(scores, response), groups, 7)
+        body = partial(S._quantile_count_with, KERNELS[kind], num_groups=batch.num_groups)
+        keep = np.asarray(batch.restore(jax.jit(body)(batch.scores, jnp.float32([p]),
+                                                      batch.groups)))
+        np.testing.assert_array_equal(keep, reference_quantile_count(scores, p, groups,
+                                                                     response), err_msg=str(p))
+        np.testing.assert_array_equal(np.asarray(S.quantile(scores, p, groups, 7, ties="break",
+                                                            response=response)), keep)
+        assert np.bincount(groups[keep], minlength=7).tolist() == [
+            math.ceil(round((1 - p) * n, 6)) for n in np.bincount(groups, minlength=7)]
+
+
+def test_quantile_ties_broken_by_response_then_index_and_the_thesis_rule_unchanged():
+    scores = np.array([1, 1, 1, 1, 2, 1, 1, 1], np.float32)
+    # Without a response the lower index wins: 2 is kept, then indices 0, 1, 2.
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.5, ties="break")),
+                                  [1, 1, 1, 0, 1, 0, 0, 0])
+    response = np.array([0, 5, 0, 5, 0, 9, 0, 0], np.float32)
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.5, ties="break",
+                                                        response=response)),
+                                  [0, 1, 0, 1, 1, 1, 0, 0])
+    # (1 - 0.7) x 10 is 3 (not 4, as float rounding would give).
+    assert int(np.asarray(S.quantile(np.ones(10), 0.7, ties="break")).sum()) == 3
+    # The thesis' rule keeps every tie: the default, and ties='keep'.
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.5)), np.ones(8, bool))
+    np.testing.assert_array_equal(np.asarray(S.quantile(scores, 0.5, ties="keep")),
+                                  np.ones(8, bool))
+    with pytest.raises(ValueError, match="ties must be one of"):
+        S.quantile(scores, 0.5, ties="random")
+    with pytest.raises(ValueError, match="response"):
+        S.quantile(scores, 0.5, ties="break", response=np.ones(3))
+    with pytest.raises(ValueError, match="response"):
+        S.quantile(scores, 0.5, ties="break", response=np.r_[np.ones(7), np.nan])

@@ -5,7 +5,7 @@ import time
 from pathlib import Path
 
 from ..datasets.grief import DAY, load_grief
-from ..evaluation import grid, report, seasonal
+from ..evaluation import grid, protocols, report, seasonal
 from ..vision import DETECTORS, FeatureCache, FeatureSettings
 
 
@@ -13,10 +13,12 @@ def register(commands) -> None:
     parser = commands.add_parser(
         "evaluate", help="evaluate every model x strategy on seasonal images",
         description="Match every session of a GRIEF-layout data set (images/SSLL.png, "
-                    "ground_truth/angles.txt) against one map session, fit every temporal model on "
-                    "the training sessions, and for each test session predict, select features, "
-                    "vote the heading with the selected features only and compare it with the "
-                    "ground truth. Writes results.csv, domination.csv, pairwise.csv, cases.csv, "
+                    "ground_truth/angles.txt) against one map session (or each in turn, see "
+                    "--protocol), fit every temporal model on the training sessions, and for each "
+                    "test session predict, select features, vote the heading with the selected "
+                    "features only and compare it with the ground truth; each configuration is "
+                    "tested against the unfiltered baseline on deviation and r_c/a (paired "
+                    "t-tests, Holm-corrected, bootstrap intervals). Writes results.csv, domination.csv, pairwise.csv, cases.csv, "
                     "results.md and PNG figures to OUT (all or nothing).")
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with images/ and "
                         "ground_truth/")
@@ -30,8 +32,16 @@ def register(commands) -> None:
     parser.add_argument("--upper", type=float, default=None, metavar="FRACTION",
                         help="use only the upper FRACTION of every image (BearNav: 0.5; default: "
                              "the whole image)")
+    parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="map-session",
+                        help="map-session: one map session, its traversals split once by time; "
+                             "all-pairs: every session in turn is the map, with that split; "
+                             "leave-one-out: every session in turn is the map and each of its "
+                             "traversals in turn is tested, with models fitted on the traversals "
+                             "before it (most cases). Training always precedes testing "
+                             "(default: map-session)")
     parser.add_argument("--map-session", type=int, default=None, metavar="S",
-                        help="the session whose images are the map (default: the first)")
+                        help="the session whose images are the map (default: the first; "
+                             "map-session protocol)")
     parser.add_argument("--train", default=None, metavar="A-B",
                         help="training sessions, e.g. 2-6 (default: the earlier half of the "
                              "other sessions)")
@@ -85,19 +95,21 @@ def run(args) -> int:
         model_specs=specs if args.models is None else grid.choose_models(specs, args.models),
         strategy_grid=(grid.THESIS_STRATEGIES if args.strategies is None
                        else grid.parse_strategies(args.strategies)),
-        alpha=args.alpha, seed=args.seed, show_progress=not args.quiet)
+        alpha=args.alpha, seed=args.seed, show_progress=not args.quiet, protocol=args.protocol)
     with report.staged_folder(out) as folder:
         report.write_report(folder, experiment.result, experiment.summary,
                             experiment.description())
     rows, labels = experiment.summary.rows, experiment.result.labels
-    better = [labels[i] for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
     best = min(range(1, len(rows)), key=lambda i: rows[i]["mean_deviation"])
     print(f"{len(rows)} configurations x {len(experiment.result.sessions)} cases "
-          f"in {time.perf_counter() - started:.0f} s")
+          f"({args.protocol}) in {time.perf_counter() - started:.0f} s")
     print(f"baseline (static all): mean deviation {rows[0]['mean_deviation']:.1f} px, "
           f"r_c/a {rows[0]['r_ca']:.3f}")
     print(f"lowest mean deviation: {labels[best]} {rows[best]['mean_deviation']:.1f} px")
-    print(f"significantly better than the baseline (p < {args.alpha:g}): "
-          + (", ".join(better) or "none"))
+    for name, key in (("deviation", "deviation"), ("r_c/a", "r_ca")):
+        better = [labels[i] for i in range(1, len(rows))
+                  if rows[i][f"{key}_vs_baseline"] == "better"]
+        print(f"significantly better than the baseline on {name} (Holm-corrected p < "
+              f"{args.alpha:g}): " + (", ".join(better) or "none"))
     print(f"wrote {out}/results.md, results.csv, domination.csv and the figures")
     return 0

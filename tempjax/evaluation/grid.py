@@ -259,14 +259,16 @@ KEYPOINT_RESPONSE = 4  # column of the detector response in the traversals' keyp
 def _select(kind: str, parameters, scores, feature_map, num_maps, key, response=None
             ) -> np.ndarray:
     """[P, Q, F] masks of one strategy kind with P parameters, in one (compiled) call: the
-    strategies batch over leading axes with one parameter per batch row. Quantile breaks ties
-    of the scores by the detector response [F] (then the index)."""
+    strategies batch over leading axes with one parameter per batch row. Quantile keeps exactly
+    ceil((1 - p) n) features of a map of n, ties of the scores broken by the detector response
+    [F] where known, then the index (`strategies.quantile(ties='break')`)."""
     batch = jnp.broadcast_to(scores, (len(parameters),) + scores.shape)
     if kind == "all":
         return np.asarray(strategies.all(batch, feature_map, num_maps))
     values = np.asarray(parameters, np.float64)[:, None] * np.ones(scores.shape[0])   # [P, Q]
     if kind == "quantile":
-        return np.asarray(strategies.quantile(batch, values, feature_map, num_maps))
+        return np.asarray(strategies.quantile(batch, values, feature_map, num_maps, ties="break",
+                                              response=response))
     values = np.round(values).astype(np.int64)
     if kind == "n_best":
         return np.asarray(strategies.n_best(batch, values, feature_map, num_maps))

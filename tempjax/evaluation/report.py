@@ -36,23 +36,26 @@ def write_report(folder, result: GridResult, summary: Summary, description: dict
                      ("n_d", "n_s", "delta", "mean_deviation")}} for i in _by_domination(summary)]),
         _write_csv(folder / "pairwise.csv", ("first", "second", "statistic", "pvalue",
                                              "first_better"), _pairs(result, summary)),
-        _write_csv(folder / "cases.csv", ("label", "session", "place", "selected", "n_matched",
-                                          "n_correct", "n_incorrect", "shift", "deviation"),
-                   _cases(result)),
+        _write_csv(folder / "cases.csv", ("label", "map_session", "session", "place", "selected",
+                                          "n_matched", "n_correct", "n_incorrect", "shift",
+                                          "deviation"), _cases(result)),
     ]
     written.append(folder / "results.md")
     written[-1].write_text(markdown(result, summary, description), encoding="utf-8")
     order = _by_deviation(summary)
+    best = [i for i in order if i][:TOP]
     cdf_path = folder / "deviation_cdf.png"
-    plot.deviation_cdf(result.deviation, result.labels, highlight=[i for i in order if i][:TOP],
-                       baseline=0, limit=float(np.percentile(result.deviation, 99)) * 1.05,
+    # The x axis reaches the largest deviation of the drawn configurations: every case shows.
+    plot.deviation_cdf(result.deviation, result.labels, highlight=best, baseline=0,
+                       limit=float(np.max(result.deviation[[0] + best])) * 1.02,
                        title="Heading deviation: the baseline and the ten best configurations"
                        ).savefig(cdf_path)
+    shown = sorted(best + [0], key=order.index)
     bars_path = folder / "r_ca.png"
-    plot.bars([summary.rows[i]["r_ca"] for i in order], [result.labels[i] for i in order],
-              "r_c/a (correct / all matches)", baseline=order.index(0),
-              title="Share of correct matches per configuration (sorted by mean deviation)"
-              ).savefig(bars_path)
+    plot.bars([summary.rows[i]["r_ca"] for i in shown], [result.labels[i] for i in shown],
+              "r_c/a (correct / all matches)", baseline=shown.index(0),
+              title=f"Share of correct matches: the baseline and the {len(best)} configurations "
+                    "of lowest mean deviation", horizontal=True).savefig(bars_path)
     return written + [cdf_path, bars_path]
 
 
@@ -81,6 +84,8 @@ def _cases(result: GridResult):
     for index, label in enumerate(result.labels):
         for case in range(len(result.sessions)):
             yield {"label": label, "session": int(result.sessions[case]),
+                   "map_session": ("" if result.map_sessions is None
+                                   else int(result.map_sessions[case])),
                    "place": int(result.places[case]), "selected": int(result.selected[index, case]),
                    "n_matched": int(result.n_matched[index, case]),
                    "n_correct": int(result.n_correct[index, case]),
@@ -112,7 +117,9 @@ _TABLE = (("configuration", "label"), ("selected", "selected"), ("n_matched", "n
           ("n_correct", "n_correct"), ("n_incorrect", "n_incorrect"), ("r_c/a", "r_ca"),
           ("r_c/i", "r_ci"), ("mean dev.", "mean_deviation"), ("median dev.", "median_deviation"),
           ("dev. < 35 px", "share_under_35"), ("n_d", "n_d"), ("n_s", "n_s"), ("δ", "delta"),
-          ("p vs baseline", "p_vs_baseline"), ("vs baseline", "vs_baseline"))
+          ("Δ dev. [95% CI]", "deviation_interval"), ("p dev. (Holm)", "p_deviation_holm"),
+          ("Δ r_c/a [95% CI]", "r_ca_interval"), ("p r_c/a (Holm)", "p_r_ca_holm"),
+          ("vs baseline (Holm)", "verdict"))
 
 
 def _table(result: GridResult, summary: Summary, indices) -> str:
@@ -120,12 +127,20 @@ def _table(result: GridResult, summary: Summary, indices) -> str:
              "|" + "|".join("---" for _ in _TABLE) + "|"]
     for index in indices:
         row = {"label": result.labels[index], **summary.rows[index]}
+        for name in ("deviation", "r_ca"):
+            row[f"{name}_interval"] = (
+                f"{row[f'{name}_difference']:+.3g} [{row[f'{name}_ci_low']:+.3g}, "
+                f"{row[f'{name}_ci_high']:+.3g}]")
+        row["verdict"] = ", ".join(f"{verdict} on {name}" for name, verdict in (
+            ("deviation", row["deviation_vs_baseline"]), ("r_c/a", row["r_ca_vs_baseline"]))
+            if verdict)
         cells = []
         for _, key in _TABLE:
             value = row[key]
             if key == "label" and index == 0:
                 value = f"**{value}** (baseline)"
-            if key == "p_vs_baseline" and index == 0:
+            if index == 0 and key in ("deviation_interval", "p_deviation_holm", "r_ca_interval",
+                                      "p_r_ca_holm"):
                 value = ""
             cells.append(_markdown_cell(value))
         lines.append("| " + " | ".join(cells) + " |")
@@ -139,19 +154,29 @@ def _markdown_cell(value) -> str:
 
 
 def verdict(result: GridResult, summary: Summary) -> str:
-    """Markdown: which configurations the paired t-tests find better or worse than the baseline."""
+    """Markdown: which configurations are significantly better or worse than the baseline on the
+    heading deviation and on r_c/a (paired t-tests, Holm's correction over the configurations)."""
     rows = summary.rows
-    winners = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
-    losers = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "worse"]
-    alpha, cases = summary.tests.alpha, len(result.sessions)
-    if winners:
-        text = (f"{len(winners)} configuration(s) have a significantly lower heading deviation "
-                f"than the baseline (paired t-test, p < {alpha:g}, {cases} paired cases): "
-                + ", ".join(result.labels[i] for i in winners) + ".")
-    else:
-        text = (f"No configuration has a significantly lower heading deviation than the baseline "
-                f"(paired t-test, p < {alpha:g}, {cases} paired cases).")
-    return text + f" {len(losers)} configuration(s) are significantly worse than the baseline."
+    alpha, cases, tested = summary.tests.alpha, len(result.sessions), len(rows) - 1
+    lines = []
+    for name, key in (("a lower heading deviation", "deviation"), ("a higher r_c/a", "r_ca")):
+        winners = [i for i in range(1, len(rows)) if rows[i][f"{key}_vs_baseline"] == "better"]
+        losers = [i for i in range(1, len(rows)) if rows[i][f"{key}_vs_baseline"] == "worse"]
+        setup = (f"(paired t-test on {cases} paired cases, Holm-corrected for {tested} "
+                 f"configurations, p < {alpha:g})")
+        if winners:
+            best = min(winners, key=lambda i: rows[i][f"p_{key}_holm"])
+            text = (f"{len(winners)} configuration(s) have significantly {name} than the baseline "
+                    f"{setup}: " + ", ".join(result.labels[i] for i in winners)
+                    + f"; the strongest evidence: {result.labels[best]} (Holm p = "
+                    f"{rows[best][f'p_{key}_holm']:.3g}).")
+        else:
+            text = f"No configuration has significantly {name} than the baseline {setup}."
+        lines.append(f"- {text} {len(losers)} configuration(s) are significantly worse.")
+    uncorrected = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
+    lines.append(f"- Without the correction (the thesis' test, used by the domination table): "
+                 f"{len(uncorrected)} configuration(s) have a lower deviation at p < {alpha:g}.")
+    return "\n".join(lines)
 
 
 def best_table(result: GridResult, summary: Summary, count: int = TOP) -> str:
@@ -187,6 +212,9 @@ def markdown(result: GridResult, summary: Summary, description: dict) -> str:
               "significantly beat it; δ = n_d − n_s.", "", domination_table(result, summary), ""]
     lines += ["## All configurations", "", _table(result, summary, range(len(result.labels))),
               "", "Columns: means over the test cases; r_c/a = correct / all matches, r_c/i = "
-              "correct / (incorrect + 1); deviation = |true offset − estimated offset| in pixels.",
+              "correct / (incorrect + 1); deviation = |true offset − estimated offset| in pixels; "
+              "Δ: mean paired difference from the baseline (configuration − baseline) with its "
+              "95% bootstrap interval; p (Holm): the paired t-test against the baseline, "
+              "Holm-corrected over the configurations.",
               "", "Figures: deviation_cdf.png (the deviation's distribution), r_ca.png.", ""]
     return "\n".join(lines)
