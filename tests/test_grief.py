@@ -120,3 +120,29 @@ def test_subset(tmp_path):
     np.testing.assert_array_equal(part.offsets[0, 0, 1], shifts[2, 3] - shifts[2, 1])
     with pytest.raises(ValueError, match="place 7 is not in"):
         dataset.subset(places=[7])
+
+
+@pytest.mark.parametrize("damage, problem", [
+    (lambda path: path.write_text("0 1 2\n0 x 2\n"), "is malformed"),
+    (lambda path: path.unlink(), "is missing")])
+def test_complete_pairwise_tables_stand_in_for_angles(tmp_path, damage, problem):
+    shifts = grief_folder(tmp_path, num_places=2, num_sessions=3, height=40, width=60)
+    tables = shifts[:, None, :] - shifts[:, :, None] + np.array([[[0, 1, 0]]])  # not angles'
+    for place in (1, 2):
+        np.savetxt(tmp_path / "ground_truth" / f"location_{place}.txt", tables[place - 1],
+                   fmt="%d")
+    damage(tmp_path / "ground_truth" / "angles.txt")
+    with pytest.warns(UserWarning, match=rf"angles\.txt {problem}.*location_1\.\.2\.txt"):
+        dataset = load_grief(tmp_path)
+    np.testing.assert_array_equal(dataset.offsets, tables)
+    np.testing.assert_array_equal(dataset.angles, tables[:, 0])
+
+
+def test_incomplete_pairwise_tables_do_not_stand_in_for_angles(tmp_path):
+    grief_folder(tmp_path, num_places=2, num_sessions=3, height=40, width=60)
+    np.savetxt(tmp_path / "ground_truth" / "location_1.txt", np.zeros((3, 3)), fmt="%d")
+    (tmp_path / "ground_truth" / "angles.txt").write_text("0 1 2\n0 x 2\n")
+    with pytest.raises(ValueError, match=r"angles\.txt, line 2, column 2: 'x' is not a number"):
+        load_grief(tmp_path)
+    (tmp_path / "ground_truth" / "angles.txt").unlink()
+    assert load_grief(tmp_path).offsets is None

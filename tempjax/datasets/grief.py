@@ -16,6 +16,7 @@ match has `x_map - x_view = -offset`.
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -98,7 +99,17 @@ def load_grief(root, session_times=None, spacing: float = 30 * DAY) -> GriefData
         raise ValueError(f"{image_folder}: no images folder (expected {root}/images/SSLL.png)")
     found = _image_files(image_folder)
     angles_path = root / "ground_truth" / "angles.txt"
-    angles = _read_table(angles_path) if angles_path.is_file() else None
+    angles = None
+    if angles_path.is_file():
+        try:
+            angles = _read_table(angles_path)
+        except ValueError as error:
+            # Complete pairwise tables can stand in for a malformed angles.txt.
+            angles = _angles_from_pairwise(root, found, angles_path, error)
+            if angles is None:
+                raise
+    else:
+        angles = _angles_from_pairwise(root, found, angles_path)
     if angles is None:
         places = np.array(sorted({place for _, place in found}))
         sessions = np.array(sorted({session for session, _ in found}))
@@ -140,6 +151,32 @@ def load_grief(root, session_times=None, spacing: float = 30 * DAY) -> GriefData
                              "sessions")
     return GriefDataset(root, images, places, sessions,
                         _session_times(session_times, sessions, spacing), angles, offsets)
+
+
+def _angles_from_pairwise(root: Path, found: dict, angles_path: Path, error=None):
+    """[P, S] offsets relative to the first session from the pairwise tables (row 0 of
+    location_L.txt) where every place of the images has a complete S x S table, with a warning
+    naming angles.txt (missing, or `error`); None where any table is absent or incomplete."""
+    places = sorted({place for _, place in found})
+    sessions = sorted({session for session, _ in found})
+    if places != list(range(1, len(places) + 1)) or sessions != list(range(1, len(sessions) + 1)):
+        return None
+    rows = []
+    for place in places:
+        path = root / "ground_truth" / f"location_{place}.txt"
+        if not path.is_file():
+            return None
+        try:
+            table = _read_table(path)
+        except ValueError:
+            return None
+        if table.shape != (len(sessions), len(sessions)):
+            return None
+        rows.append(table[0])
+    problem = "is missing" if error is None else f"is malformed ({error})"
+    warnings.warn(f"{angles_path} {problem}: the ground truth is read from the pairwise tables "
+                  f"{root / 'ground_truth'}/location_1..{len(places)}.txt", stacklevel=3)
+    return np.array(rows, np.float64)
 
 
 def _image_files(folder: Path) -> dict:
