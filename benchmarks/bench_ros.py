@@ -7,8 +7,10 @@ the same place in the other sessions (cycled), handed to the node's frame step e
 before each the local map is selected again (as at a map change). Per frame it times:
 
 - select: predict the map's scores and pick the features (`TemporalRoute.select`);
-- to publish: from the start of the selection to /cmd and /navigationInfo sent (the latency of
-  the correction);
+- to /cmd: from the start of the selection to the correction sent (detect, match, vote, label,
+  publish /cmd: the latency that steers);
+- to publish: the same to /navigationInfo sent too (its ~2500 features are serialized by genpy
+  in Python);
 - frame: detect the view's features, match, vote, label, publish /cmd and /navigationInfo, and
   write the labels to the history file (the node's `frame`);
 - of which navigate (detect + match + vote + label, `navigation_frame.navigate`) and the history
@@ -34,6 +36,7 @@ import numpy as np
 MAP_FEATURES = 1000
 SELECTED = 500
 RATE_HZ = 10.0
+TIMINGS = ("select", "to /cmd", "to publish", "frame", "navigate", "history write")
 
 
 def _free_port() -> int:
@@ -75,8 +78,7 @@ def run(frames: int, data: Path) -> dict:
         while (navigator.command.get_num_connections() < 1
                or navigator.info.get_num_connections() < 1) and time.monotonic() < deadline:
             time.sleep(0.05)
-        timings = {"select": [], "to publish": [], "frame": [], "navigate": [],
-                   "history write": []}
+        timings = {name: [] for name in TIMINGS}
         period = 1.0 / RATE_HZ
         start = time.perf_counter()
         for index in range(frames + 3):  # the first frames compile: not counted
@@ -90,6 +92,7 @@ def run(frames: int, data: Path) -> dict:
             done = time.perf_counter()
             if index >= 3:
                 timings["select"].append(selected - tick)
+                timings["to /cmd"].append(navigator.commanded_at - tick)
                 timings["to publish"].append(navigator.published_at - tick)
                 timings["frame"].append(done - selected)
             start += period
@@ -135,7 +138,7 @@ def main(argv=None) -> int:
     print(f"navigator at {RATE_HZ:g} Hz, local map of {MAP_FEATURES} ORB features, n_best "
           f"{SELECTED}, camera images 1024x384 with up to 2000 ORB features; "
           f"{result['frames']} frames, {result['published']} /cmd received")
-    for name in ("select", "to publish", "frame", "navigate", "history write"):
+    for name in TIMINGS:
         p50, p99 = result[name]
         print(f"  {name:14s} p50 {p50:7.1f} ms   p99 {p99:7.1f} ms")
     print(f"  history file at the end: {result['history observations']} observations")

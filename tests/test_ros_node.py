@@ -30,6 +30,7 @@ TRAINING = (2, 3, 4)
 VIEW_SESSION = 6
 PLACE = 3  # the place (local map index PLACE - 1) the view is taken at
 STRATEGY_N = 150
+STARTUP = 150.0  # s
 # stroll_bearnav's generated messages carry these md5sums (its devel/ tree, from the same
 # definitions): equal sums are what lets the node talk to its navigator unchanged.
 STROLL_MD5 = {"Feature": "4fee28b7b26e4a1bbd92f2b4f4726cd5",
@@ -175,7 +176,8 @@ class Node:
                                         stdout=self.log, stderr=subprocess.STDOUT)
 
     def output(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return Path(self.log.name).read_text()
 
     def stop(self) -> int:
@@ -226,7 +228,9 @@ def _publish(rospy, topic, kind, message, latch: bool = True):
     """Publish once a subscriber is connected; latched, so that a subscriber that connects
     later (a restarted node) gets it too."""
     publisher = rospy.Publisher(topic, kind, queue_size=10, latch=latch)
-    _wait(lambda: publisher.get_num_connections() >= 1, 20, f"a subscriber of {topic}")
+    # A node's start (importing jax, OpenCV and rospy, loading the route) takes long on a busy
+    # machine; the generous timeouts only matter when something is wrong.
+    _wait(lambda: publisher.get_num_connections() >= 1, STARTUP, f"a subscriber of {topic}")
     publisher.publish(message)
     return publisher
 
@@ -265,7 +269,7 @@ def test_navigator_heading_matches_the_offline_pipeline(ros, route, tmp_path):
         image.header.stamp = rospy.Time(int(route["time"]))
         before = tj.read_history(history).num_observations
         frames = _publish(rospy, "/image", Image, image)
-        info = infos.wait(1, 60, "navigationInfo\n" + node.output())
+        info = infos.wait(1, STARTUP, "navigationInfo\n" + node.output())
         command = commands.wait(1, 10, "/cmd")
         del frames
 
@@ -305,7 +309,7 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
     node = Node(ros, "preprocessor", _arguments(route, history))
     try:
         distance = _publish(rospy, "/distance", Float32, Float32(float(PLACE - 1)))
-        published = local_maps.wait(1, 60, "the first local map\n" + node.output())
+        published = local_maps.wait(1, STARTUP, "the first local map\n" + node.output())
         selected, scores = _offline_selection(route, history, PLACE - 1)
         map_features = route["features"][PLACE - 1]
         assert published.id == str(route["paths"][PLACE - 1])
@@ -342,7 +346,7 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
         local_maps.messages.clear()
         node = Node(ros, "preprocessor", _arguments(route, history))
         distance.publish(Float32(float(PLACE - 1)))
-        again = local_maps.wait(1, 60, "the local map after the restart\n" + node.output())
+        again = local_maps.wait(1, STARTUP, "the local map after the restart\n" + node.output())
         selected_again, scores_again = _offline_selection(route, history, PLACE - 1)
         assert len(again.feature) == len(selected_again)
         np.testing.assert_allclose([f.rating for f in again.feature],

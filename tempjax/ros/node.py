@@ -116,13 +116,22 @@ class TemporalNode:
         array.distance = float(self.route.distances[selection.map_index])
         array.id = self.route.map_name(selection.map_index)
         descriptors = local.descriptors.astype(np.float32)
-        for index, score in zip(selection.features.tolist(), selection.scores.tolist()):
-            x, y, size, angle, response, octave = local.keypoints[index]
-            array.feature.append(self.msg.Feature(
-                x=x, y=y, size=size, angle=angle, response=response, octave=int(octave),
-                class_id=int(local.class_id[index]), descriptor=descriptors[index].tolist(),
-                rating=score))
+        keypoints, class_id = local.keypoints.tolist(), local.class_id.tolist()
+        array.feature = [self.feature(keypoints[index], class_id[index],
+                                      descriptors[index].tolist(), score)
+                         for index, score in zip(selection.features.tolist(),
+                                                 selection.scores.tolist())]
         return array
+
+    def feature(self, keypoint, class_id: int, descriptor: list, rating: float):
+        """A Feature message (set field by field: genpy's keyword constructor is ~20x slower,
+        which at 2000 features a frame is tens of ms)."""
+        feature = self.msg.Feature()
+        (feature.x, feature.y, feature.size, feature.angle, feature.response,
+         octave) = keypoint
+        feature.octave, feature.class_id = int(octave), class_id
+        feature.descriptor, feature.rating = descriptor, rating
+        return feature
 
     @staticmethod
     def _keypoint_index(keypoints) -> dict:
@@ -200,7 +209,7 @@ class NavigatorNode(TemporalNode):
                                         params.get("upper") or None).checked()
         self.ratio = float(params.get("ratio") or 0.8)
         self.max_dy = float(params.get("max_dy") or 50.0)
-        self.published_at = None
+        self.commanded_at = self.published_at = None  # perf_counter at the last publishes
         self.view_descriptors = bool(params.get("view_descriptors"))
         self.command = rospy.Publisher("/cmd", Twist, queue_size=1)
         self.info = rospy.Publisher("/navigationInfo", self.msg.NavigationInfo, queue_size=10)
@@ -226,9 +235,10 @@ class NavigatorNode(TemporalNode):
         frame = navigate(chosen, image, self.settings, self.ratio, self.max_dy)
         twist = self.Twist()
         twist.angular.z = self.gain * frame.shift
-        self.command.publish(twist)
+        self.command.publish(twist)  # the correction first: its latency is what steers
+        self.commanded_at = wallclock.perf_counter()
         self.info.publish(self.navigation_info(selection, frame, stamp))
-        self.published_at = wallclock.perf_counter()  # the correction is out: its latency ends
+        self.published_at = wallclock.perf_counter()
         self.route.observe(selection.map_index, selection.features, frame.labels,
                            self.observation_time(stamp))
         return frame.shift
@@ -242,11 +252,8 @@ class NavigatorNode(TemporalNode):
         # ~view_descriptors sends them too, at some 100 ms per frame of 2000 ORB features).
         descriptors = (frame.view.descriptors.astype(np.float32).tolist()
                        if self.view_descriptors else [[]] * frame.view.num_features)
-        for row, descriptor in zip(frame.view.keypoints.tolist(), descriptors):
-            x, y, size, angle, response, octave = row
-            info.view.feature.append(self.msg.Feature(
-                x=x, y=y, size=size, angle=angle, response=response, octave=int(octave),
-                class_id=-1, descriptor=descriptor, rating=0.0))
+        info.view.feature = [self.feature(row, -1, descriptor, 0.0) for row, descriptor
+                             in zip(frame.view.keypoints.tolist(), descriptors)]
         matched = frame.matches.matched
         info.histogram = np.asarray(frame.vote.histogram).astype(int).tolist()
         info.mapMatchIndex = frame.matches.view_index.astype(int).tolist()
@@ -329,7 +336,15 @@ def run(kind: str, defaults: dict, argv=None) -> None:
     """Start node `kind` ('preprocessor' or 'navigator') and spin until shutdown. Every private
     ROS parameter present overrides the same name in `defaults`."""
     environment.require_ros(f"tempjax ros {kind}")
+    configuration(defaults)  # a wrong model or strategy on the command line fails at once
+    import rosgraph
     import rospy
+    if not rosgraph.is_master_online():
+        # rospy gives up at once without a master; like roscpp's nodes, wait for one.
+        print(f"tempjax ros {kind}: waiting for the ROS master at {rosgraph.get_master_uri()}",
+              flush=True)
+        while not rosgraph.is_master_online():
+            wallclock.sleep(0.5)
     rospy.init_node("map_preprocessor" if kind == "preprocessor" else "tempjax_navigator",
                     argv=argv)
     params = {name: rospy.get_param(f"~{name}", value) for name, value in defaults.items()}
