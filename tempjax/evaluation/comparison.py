@@ -1,5 +1,6 @@
-"""Temporal models compared as predictors: Brier score (MSE), log loss and ROC AUC of their
-predictions against observations made later (e.g. a test week, or ground-truth presence)."""
+"""Temporal models compared as predictors: Brier score (MSE), log loss, ROC AUC and, at threshold
+0.5, accuracy, precision, recall and F1 of their predictions against observations made later (e.g.
+a test week, or ground-truth presence)."""
 from __future__ import annotations
 
 from typing import Mapping, NamedTuple, Sequence
@@ -9,20 +10,26 @@ import numpy as np
 from .. import _checks
 from ..history import History
 from ..models.base import ModelState, TemporalModel, fit
-from .metrics import brier_score, log_loss, roc_auc
+from .metrics import brier_score, classification, log_loss, roc_auc
 
 _QUERY_BLOCK = 4096  # prediction times per call (scores [F, block] at a time)
 
 
 class PredictiveScores(NamedTuple):
-    """One model's scores over every target. brier, log_loss: NaN when its scores are not all
-    probabilities in [0, 1]; roc_auc: NaN without both outcomes among the targets."""
+    """One model's scores over every target. brier, log_loss (probabilities clipped to
+    [1e-7, 1 - 1e-7]), accuracy, precision, recall, f1 (decisions p > 0.5; metrics.classification):
+    NaN when its scores are not all probabilities in [0, 1]; roc_auc: NaN without both outcomes
+    among the targets."""
 
     model: str
     brier: float
     log_loss: float
     roc_auc: float
     targets: int
+    accuracy: float = float("nan")
+    precision: float = float("nan")
+    recall: float = float("nan")
+    f1: float = float("nan")
 
 
 class PredictiveComparison(NamedTuple):
@@ -34,19 +41,24 @@ class PredictiveComparison(NamedTuple):
 
     def table(self, digits: int = 4) -> str:
         """The rows as a Markdown table."""
-        lines = ["| model | MSE (Brier) | log loss | ROC AUC | targets |",
-                 "|---|---:|---:|---:|---:|"]
+        lines = ["| model | MSE (Brier) | log loss | ROC AUC | accuracy | precision | recall | F1 "
+                 "| targets |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for row in self.rows:
-            values = [f"{value:.{digits}f}" for value in (row.brier, row.log_loss, row.roc_auc)]
+            values = [f"{value:.{digits}f}" for value in (row.brier, row.log_loss, row.roc_auc,
+                                                          row.accuracy, row.precision,
+                                                          row.recall, row.f1)]
             lines.append(f"| {row.model} | " + " | ".join(values) + f" | {row.targets} |")
         return "\n".join(lines)
 
     def best(self, metric: str = "brier") -> str:
-        """The model with the best `metric` (lowest brier / log_loss, highest roc_auc)."""
-        if metric not in ("brier", "log_loss", "roc_auc"):
-            raise ValueError(f"metric must be 'brier', 'log_loss' or 'roc_auc', got {metric!r}")
+        """The model with the best `metric` (lowest brier / log_loss, highest roc_auc, accuracy,
+        precision, recall or f1)."""
+        highest = ("roc_auc", "accuracy", "precision", "recall", "f1")
+        if metric not in ("brier", "log_loss") + highest:
+            raise ValueError(f"metric must be one of brier, log_loss, {', '.join(highest)}; got "
+                             f"{metric!r}")
         values = np.array([getattr(row, metric) for row in self.rows])
-        if metric == "roc_auc":
+        if metric in highest:
             values = -values
         return self.rows[int(np.nanargmin(values))].model
 
@@ -91,7 +103,7 @@ def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], tr
         else:
             predicted = _filtered(model, state, targets, observations, step)
         predictions[name] = predicted
-        rows.append(_scores(name, predicted, outcomes, mask))
+        rows.append(scores_of(name, predicted, outcomes, mask))
     return PredictiveComparison(rows, predictions)
 
 
@@ -132,14 +144,17 @@ def _filtered(model, state, targets: History, observations: History, step: float
     return predicted
 
 
-def _scores(name: str, predicted, outcomes, mask) -> PredictiveScores:
+def scores_of(name: str, predicted, outcomes, mask) -> PredictiveScores:
+    """The PredictiveScores of predictions [F, T] of outcomes [F, T] (bool) where mask [F, T]."""
     selected = predicted[mask]
     probabilities = bool(np.all((selected >= 0) & (selected <= 1)))
+    decisions = (classification(predicted, outcomes, mask) if probabilities
+                 else (float("nan"),) * 4)
     return PredictiveScores(
         name,
         brier_score(predicted, outcomes, mask) if probabilities else float("nan"),
         log_loss(predicted, outcomes, mask) if probabilities else float("nan"),
-        roc_auc(predicted, outcomes, mask), int(mask.sum()))
+        roc_auc(predicted, outcomes, mask), int(mask.sum()), *decisions)
 
 
 def _named(models) -> dict:

@@ -1,4 +1,5 @@
-"""How well scores predict binary outcomes: ROC AUC, precision of the top fraction, Brier, log loss.
+"""How well scores predict binary outcomes: ROC AUC, precision of the top fraction, Brier, log loss,
+and the accuracy, precision, recall and F1 of thresholded probabilities.
 
 Every function takes `scores` (or probabilities) of any shape, e.g. [N] or [F, Q], `outcomes` of
 the same shape (bool or 0/1: 1 = the event happened, e.g. the feature was matched correctly), and
@@ -6,6 +7,8 @@ an optional boolean `mask` of the same shape selecting the entries to use. Entri
 result is a Python float, NaN when it is undefined (nothing selected, or AUC with a single class).
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -86,6 +89,35 @@ def log_loss(probabilities, outcomes, mask=None, eps: float = 1e-7) -> float:
         return float("nan")
     clipped = np.clip(probabilities, eps, 1.0 - eps)
     return float(-np.mean(np.where(outcomes, np.log(clipped), np.log1p(-clipped))))
+
+
+class Classification(NamedTuple):
+    """Scores of the decisions `probability > threshold`: accuracy, precision, recall and F1 of
+    the positive class (precision 0 without a positive decision, recall 0 without a positive
+    outcome, F1 0 where both are 0, as scikit-learn's zero_division=0); NaN with nothing
+    selected."""
+
+    accuracy: float
+    precision: float
+    recall: float
+    f1: float
+
+
+def classification(probabilities, outcomes, mask=None, threshold: float = 0.5) -> Classification:
+    """Accuracy, precision, recall and F1 of thresholded probabilities in [0, 1] (Perpetua's
+    metrics at threshold 0.5)."""
+    threshold = _checks.probability("threshold", threshold)
+    probabilities, outcomes = _selected("probabilities", probabilities, outcomes, mask,
+                                        probability=True)
+    if len(probabilities) == 0:
+        return Classification(*(float("nan"),) * 4)
+    decided = probabilities > threshold
+    true_positives = int(np.sum(decided & outcomes))
+    precision = true_positives / max(int(decided.sum()), 1)
+    recall = true_positives / max(int(outcomes.sum()), 1)
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return Classification(float(np.mean(decided == outcomes)), float(precision), float(recall),
+                          float(f1))
 
 
 def _selected(name, scores, outcomes, mask, probability=False):
