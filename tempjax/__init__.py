@@ -14,7 +14,7 @@ from .repeat import Visits, replay, repeat_step
 
 __version__ = "0.1.0"
 
-_HARNESS = ("datasets", "distributed", "evaluation", "plot", "store", "vision")
+_HARNESS = ("datasets", "distributed", "evaluation", "features", "plot", "store", "vision")
 
 __all__ = ["History", "Observations", "KEYPOINT_FIELDS", "ModelState", "TemporalModel", "fit",
            "heading", "models", "navigation", "strategies", "read_history", "write_history",

@@ -1,6 +1,10 @@
 """The image frontend (OpenCV): features of images, cached on disk, and map-to-view matches.
 
-Detection and description: ORB (binary descriptors, the default) or SIFT (float descriptors).
+Detection: ORB (the default), SIFT, FAST or GFTT (good features to track, Shi-Tomasi) keypoints.
+Description: ORB or BRIEF/GRIEF (binary, `tempjax.features`), SIFT or root-SIFT (float).
+Upright features have their keypoint angle fixed at 0 before they are described (a robot's
+camera does not roll, so rotation invariance only costs distinctiveness). At most
+`num_features` features are kept per image, the strongest by detector response.
 Matching follows BearNav: every map feature queries the view image's features by brute force, k = 2,
 Hamming distance for binary and L2 for float descriptors, keeps its nearest neighbour when it passes
 the ratio test, and drops it when the two keypoints differ by more than `max_dy` pixels vertically.
@@ -13,6 +17,7 @@ import hashlib
 import os
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
+from functools import lru_cache
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
@@ -22,27 +27,54 @@ import numpy as np
 from . import _checks
 from ._cache import default_cache_folder
 from ._progress import progress
+from .features import pairs as _pairs
+from .features.brief import describe as _describe_binary
 from .history import KEYPOINT_FIELDS
 
-DETECTORS = ("orb", "sift")
-_CACHE_VERSION = 1
+DETECTORS = ("orb", "sift", "fast", "gftt")
+DESCRIPTORS = ("orb", "sift", "root-sift", "brief", "grief")
+# The descriptor a detector gets when none is named.
+DEFAULT_DESCRIPTOR = {"orb": "orb", "sift": "sift", "fast": "brief", "gftt": "brief"}
+BINARY_DESCRIPTORS = ("orb", "brief", "grief")
+_CACHE_VERSION = 2
 
 
 class FeatureSettings(NamedTuple):
-    """How features are detected.
+    """How features are detected and described.
 
-    detector: 'orb' or 'sift'. num_features: the most keypoints kept per image (strongest first).
-    upper: use only the upper fraction of the image rows (BearNav: 0.5); None uses the whole image.
-    Keypoint coordinates are always in the full image.
+    detector: one of DETECTORS. num_features: the most features kept per image (the strongest by
+    detector response). upper: use only the upper fraction of the image rows (BearNav: 0.5); None
+    uses the whole image. Keypoint coordinates are always in the full image. descriptor: one of
+    DESCRIPTORS; None: the detector's own (BRIEF for FAST and GFTT). upright: fix every keypoint's
+    angle at 0 before describing (keypoints that then coincide are kept once). pairs: a pairs
+    table file (.npz, `tempjax.features.PairTable.save`) for 'brief' or 'grief'; None: the default
+    table (BRIEF's random one, or the GRIEF table shipped with tempjax). BRIEF/GRIEF drop keypoints
+    closer than the table's border (28 px for a 48 px patch) to an edge of the (cropped) image.
     """
 
     detector: str = "orb"
     num_features: int = 2000
     upper: float | None = None
+    descriptor: str | None = None
+    upright: bool = False
+    pairs: str | None = None
 
     def checked(self) -> "FeatureSettings":
         if self.detector not in DETECTORS:
             raise ValueError(f"detector must be one of {DETECTORS}, got {self.detector!r}")
+        descriptor = DEFAULT_DESCRIPTOR[self.detector] if self.descriptor is None \
+            else self.descriptor
+        if descriptor not in DESCRIPTORS:
+            raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
+        if not isinstance(self.upright, (bool, np.bool_)):
+            raise TypeError(f"upright must be True or False, got {self.upright!r}")
+        pairs = self.pairs
+        if pairs is not None:
+            if descriptor not in ("brief", "grief"):
+                raise ValueError(f"pairs is a table of the 'brief' and 'grief' descriptors, not of "
+                                 f"{descriptor!r}")
+            pairs = str(pairs)
+            _table(descriptor, pairs)  # a bad file is reported before any work
         num_features = _checks.count("num_features", self.num_features)
         if num_features == 0:
             raise ValueError("num_features must be > 0, got 0")
@@ -51,22 +83,49 @@ class FeatureSettings(NamedTuple):
             upper = _checks.real("upper", upper)
             if not 0.0 < upper <= 1.0:
                 raise ValueError(f"upper must be in (0, 1], got {upper!r}")
-        return FeatureSettings(self.detector, num_features, upper)
+        return FeatureSettings(self.detector, num_features, upper, descriptor,
+                               bool(self.upright), pairs)
 
     @property
     def binary(self) -> bool:
         """Whether the descriptors are binary (Hamming distance) rather than float (L2)."""
-        return self.detector == "orb"
+        descriptor = self.descriptor or DEFAULT_DESCRIPTOR.get(self.detector)
+        return descriptor in BINARY_DESCRIPTORS
+
+    @property
+    def label(self) -> str:
+        """e.g. 'ORB', 'upright SIFT/root-SIFT', 'FAST/GRIEF'."""
+        settings = self.checked()
+        own = settings.descriptor == settings.detector
+        name = settings.detector.upper() + ("" if own else "/" + _NAMES[settings.descriptor])
+        return ("upright " if settings.upright else "") + name
 
     def key(self) -> str:
-        """Text identifying everything that changes the features (OpenCV's version included)."""
-        return (f"v{_CACHE_VERSION}/{self.detector}/n{self.num_features}/upper{self.upper}/"
-                f"opencv{cv2.__version__}")
+        """Text identifying everything that changes the features (OpenCV's version and the pairs
+        table included)."""
+        settings = self.checked()
+        table = ""
+        if settings.descriptor in ("brief", "grief"):
+            table = "/pairs" + _table(settings.descriptor, settings.pairs).digest()
+        return (f"v{_CACHE_VERSION}/{settings.detector}/{settings.descriptor}"
+                f"/upright{settings.upright}/n{settings.num_features}/upper{settings.upper}"
+                f"{table}/opencv{cv2.__version__}")
+
+
+_NAMES = {"orb": "ORB", "sift": "SIFT", "root-sift": "root-SIFT", "brief": "BRIEF",
+          "grief": "GRIEF"}
+
+
+@lru_cache(maxsize=16)
+def _table(descriptor: str, path: str | None) -> _pairs.PairTable:
+    if path is not None:
+        return _pairs.load_table(path)
+    return _pairs.brief_table() if descriptor == "brief" else _pairs.grief_table()
 
 
 class ImageFeatures(NamedTuple):
     """Features of one image: keypoints [N, 6] float64 (x, y, size, angle, response, octave) and
-    descriptors [N, D] (uint8 for ORB, float32 for SIFT)."""
+    descriptors [N, D] (uint8 for the binary descriptors, float32 for SIFT and root-SIFT)."""
 
     keypoints: np.ndarray
     descriptors: np.ndarray
@@ -147,20 +206,123 @@ def detect(image, settings: FeatureSettings = FeatureSettings()) -> ImageFeature
 
 def _detect(image: np.ndarray, settings: FeatureSettings) -> ImageFeatures:
     rows = image.shape[0] if settings.upper is None else max(1, round(image.shape[0] * settings.upper))
-    if settings.detector == "orb":
-        detector = cv2.ORB_create(nfeatures=settings.num_features)
-        width, dtype = detector.descriptorSize(), np.uint8
-    else:
-        detector = cv2.SIFT_create(nfeatures=settings.num_features)
-        width, dtype = detector.descriptorSize(), np.float32
     # The crop is a view of the top rows, so keypoint coordinates are those of the full image.
-    keypoints, descriptors = detector.detectAndCompute(image[:rows], None)
-    if descriptors is None or not keypoints:
-        return ImageFeatures(np.zeros((0, len(KEYPOINT_FIELDS))), np.zeros((0, width), dtype))
+    crop = image[:rows]
+    descriptor = settings.descriptor
+    if descriptor == settings.detector and not settings.upright:
+        # OpenCV's own detector and descriptor in one pass.
+        extractor = _opencv(descriptor, settings.num_features)
+        keypoints, descriptors = extractor.detectAndCompute(crop, None)
+        if descriptors is None or not keypoints:
+            return _no_features(settings)
+        return _strongest(_points(keypoints), descriptors, settings.num_features)
+    binary_table = _table(descriptor, settings.pairs) if descriptor in ("brief", "grief") else None
+    border = _ORB_BORDER if descriptor == "orb" else 0
+    border = binary_table.border if binary_table is not None else border
+    mask = None
+    if border and min(crop.shape) > 2 * border:
+        # Detected where they can be described, so that up to num_features survive the border.
+        mask = np.zeros(crop.shape, np.uint8)
+        mask[border:-border, border:-border] = 255
+    keypoints = _detector(settings.detector, settings.num_features).detect(crop, mask)
+    points = _points(keypoints)
+    if settings.upright:
+        points[:, 3] = 0.0
+    if settings.upright or binary_table is not None:
+        # SIFT gives one keypoint per dominant orientation: upright, or described without an
+        # angle, they coincide and are kept once.
+        _, first = np.unique(points[:, [0, 1, 2, 5]], axis=0, return_index=True)
+        points = points[np.sort(first)]
+    order = np.argsort(-points[:, 4], kind="stable")[: settings.num_features]
+    points = points[order]
+    if binary_table is not None:
+        found = _describe_binary(crop, points[:, :2], binary_table)
+        # Keypoints too near the edge to be described are dropped (the mask keeps the detectors
+        # away from the border; rounding can still put a subpixel keypoint on it).
+        points, descriptors = points[found.inside], found.descriptors[found.inside]
+    else:
+        extractor = _opencv("sift" if descriptor == "root-sift" else descriptor,
+                            settings.num_features)
+        native = settings.detector == ("sift" if descriptor == "root-sift" else descriptor)
+        # Octaves mean different things to ORB (a pyramid level) and SIFT (packed bits): another
+        # detector's keypoints are described at the image's own scale.
+        described, descriptors = extractor.compute(
+            crop, [_keypoint(p if native else (*p[:5], 0)) for p in points])
+        if descriptors is None or not described:
+            return _no_features(settings)
+        # OpenCV drops keypoints it cannot describe: the survivors, as arrays (with their
+        # detector's octaves).
+        kept = _points(described)
+        if not native:
+            index = {tuple(p[:3]): i for i, p in enumerate(points)}
+            kept[:, 5] = points[[index[tuple(p[:3])] for p in kept], 5]
+        points = kept
+        if descriptor == "root-sift":
+            descriptors = _root_sift(descriptors)
+    if not len(points):
+        return _no_features(settings)
+    return _strongest(points, descriptors, settings.num_features)
+
+
+# ORB describes no keypoint within its edge threshold (31 px) of an edge.
+_ORB_BORDER = 32
+
+
+def _opencv(name: str, num_features: int):
+    if name == "orb":
+        return cv2.ORB_create(nfeatures=num_features)
+    return cv2.SIFT_create(nfeatures=num_features)
+
+
+def _detector(name: str, num_features: int):
+    if name == "fast":
+        # Threshold 0 as in the GRIEF benchmark: every corner, the strongest kept afterwards.
+        return cv2.FastFeatureDetector_create(threshold=0, nonmaxSuppression=True)
+    if name == "gftt":
+        return cv2.GFTTDetector_create(maxCorners=num_features, qualityLevel=0.01, minDistance=1,
+                                       blockSize=3)
+    if name == "sift":
+        # All of them: upright, several of the strongest N may coincide.
+        return cv2.SIFT_create()
+    return _opencv(name, num_features)
+
+
+def _points(keypoints) -> np.ndarray:
     # OpenCV's Python API gives keypoints only as objects; this is the one conversion per image.
-    points = np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response, k.octave) for k in keypoints],
-                      np.float64)
-    return ImageFeatures(points, np.ascontiguousarray(descriptors, dtype))
+    return np.array([(k.pt[0], k.pt[1], k.size, k.angle, k.response, k.octave) for k in keypoints],
+                    np.float64).reshape(-1, len(KEYPOINT_FIELDS))
+
+
+def _keypoint(point) -> cv2.KeyPoint:
+    x, y, size, angle, response, octave = point
+    return cv2.KeyPoint(float(x), float(y), float(size), float(angle), float(response),
+                        int(octave))
+
+
+def _root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """Root-SIFT (Arandjelovic and Zisserman): each SIFT row divided by its L1 norm, square-rooted,
+    so that L2 distances compare them as the Hellinger kernel does; rows have unit L2 norm."""
+    descriptors = np.abs(descriptors.astype(np.float32))
+    norms = descriptors.sum(axis=1, keepdims=True)
+    return np.sqrt(descriptors / np.where(norms > 0, norms, 1)).astype(np.float32)
+
+
+def _strongest(points: np.ndarray, descriptors: np.ndarray, limit: int) -> ImageFeatures:
+    """At most `limit` features: the strongest by response (ties to the earlier), in the order
+    they came (OpenCV's SIFT keeps every keypoint tied with the last one, so N + 1 or more)."""
+    if len(points) > limit:
+        keep = np.sort(np.argsort(-points[:, 4], kind="stable")[:limit])
+        points, descriptors = points[keep], descriptors[keep]
+    return ImageFeatures(np.ascontiguousarray(points, np.float64),
+                         np.ascontiguousarray(descriptors))
+
+
+def _no_features(settings: FeatureSettings) -> ImageFeatures:
+    if settings.descriptor in ("brief", "grief"):
+        width, dtype = _table(settings.descriptor, settings.pairs).num_bytes, np.uint8
+    else:
+        width, dtype = (32, np.uint8) if settings.descriptor == "orb" else (128, np.float32)
+    return ImageFeatures(np.zeros((0, len(KEYPOINT_FIELDS))), np.zeros((0, width), dtype))
 
 
 class FeatureCache:
@@ -234,7 +396,7 @@ def detect_all(images: Sequence, settings: FeatureSettings = FeatureSettings(), 
     workers = workers or os.cpu_count() or 1
     with ThreadPoolExecutor(max_workers=workers) as pool:
         return list(progress(pool.map(compute, images), total=len(images),
-                             desc=f"{settings.detector} features", enabled=show_progress))
+                             desc=f"{settings.label} features", enabled=show_progress))
 
 
 def match(map_features: ImageFeatures, view_features: ImageFeatures, ratio: float = 0.8,

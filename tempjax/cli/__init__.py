@@ -9,8 +9,8 @@ import importlib
 import sys
 
 # Module names under tempjax.cli, in the order `tempjax --help` lists them.
-COMMANDS = ["demo", "simulate", "predict", "select", "evaluate", "store", "import_bag",
-            "export_bag", "ros"]
+COMMANDS = ["demo", "simulate", "predict", "select", "evaluate", "features", "store",
+            "import_bag", "export_bag", "ros"]
 
 
 def build_parser() -> argparse.ArgumentParser:
