@@ -288,7 +288,7 @@ class MasterWatch:
         thread.start()
 
     def run(self) -> None:
-        reachable = True
+        reachable, seen = True, False
         while not self.rospy.is_shutdown():
             wallclock.sleep(self.period)
             try:
@@ -299,8 +299,11 @@ class MasterWatch:
                                        "on over the connections already made")
                 reachable = False
                 continue
-            if not reachable or not self._registered(publishers, subscribers):
+            registered = self._registered(publishers, subscribers)
+            # Until rospy's own registration has shown up, a missing topic is only late.
+            if seen and (not reachable or not registered):
                 self.register()
+            seen = seen or registered
             reachable = True
 
     def _registered(self, publishers, subscribers) -> bool:
