@@ -21,6 +21,7 @@ import numpy as np
 import optax
 from jax.scipy.stats import norm
 
+from .._time import bucket
 from ._survival import FAMILIES, SurvivalPrior, check_family
 
 _STEPS = 600          # Adam steps per fit
@@ -138,13 +139,21 @@ def fit_priors(family: str, durations, censored, valid, max_components: int) -> 
     zero-weight copies of the first component where BIC chose fewer components). A feature with
     no phase gets the prior fitted to every feature's phases together."""
     family = check_family(family)
-    empty = ~np.asarray(valid).any(axis=1)
+    # Phases padded to a shape bucket: histories of similar sizes share the compiled fits.
+    width = np.shape(durations)[1]
+    pad = ((0, 0), (0, bucket(width) - width))
+    durations, censored, valid = (np.pad(np.asarray(a), pad) for a in (durations, censored,
+                                                                         valid))
+    empty = ~valid.any(axis=1)
     if empty.all():
         raise ValueError("the history has no phase to learn this prior from")
     prior = _select(family, durations, censored, valid, max_components)
     if empty.any():
-        pooled = _select(family, np.asarray(durations)[valid][None], np.asarray(censored)[valid][None],
-                         np.ones((1, int(np.sum(valid))), bool), max_components)
+        total = int(valid.sum())
+        pad = ((0, 0), (0, bucket(total) - total))
+        pooled = _select(family, np.pad(durations[valid][None], pad),
+                         np.pad(censored[valid][None], pad),
+                         np.pad(np.ones((1, total), bool), pad), max_components)
         prior = SurvivalPrior(family, *(np.where(empty[:, None], shared, own) for own, shared in
                                         zip(prior[1:], pooled[1:])))
     return prior
