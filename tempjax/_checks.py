@@ -15,9 +15,18 @@ def _index(flat_index: int, shape: tuple) -> str:
     return "[" + ", ".join(str(i) for i in np.unravel_index(flat_index, shape)) + "]"
 
 
+def as_array(name: str, value) -> np.ndarray:
+    """np.asarray(value), with ragged nested lists refused naming `name`."""
+    try:
+        return np.asarray(value)
+    except ValueError:
+        raise ValueError(f"{name} must be a rectangular array (its rows have different "
+                         "lengths)") from None
+
+
 def as_numeric(name: str, value, ndim: int | None = None) -> np.ndarray:
     """`value` as a numpy array of numbers (bool, int or float); `ndim` checked if given."""
-    array = np.asarray(value)
+    array = as_array(name, value)
     if array.dtype == object or not (
         np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_
     ):
@@ -59,7 +68,7 @@ def as_states(name: str, value) -> np.ndarray:
 
 
 def as_mask(name: str, value, shape: tuple) -> np.ndarray:
-    array = np.asarray(value)
+    array = as_array(name, value)
     if array.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
     if array.dtype != np.bool_:
@@ -200,3 +209,28 @@ def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
         num_groups = int(array.max()) + 1 if array.size else 1
     checked = as_indices("groups", array.reshape(-1), max(num_groups, 1))
     return checked.reshape(array.shape), max(num_groups, 1)
+
+
+_FLOAT32_INTEGERS = 1 << 24  # every integer up to it is a float32 exactly
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def as_float32_values(name: str, value) -> np.ndarray:
+    """Numbers (scores, times) that float32 holds, as a numpy array of the given dtype: integers
+    beyond +-2**24 (which float32 would round, and int32 wrap) and finite floats beyond
+    float32's +-3.4e38 (which would become infinite and tie) are refused, naming the entry."""
+    array = as_numeric(name, value)
+    if array.dtype == np.bool_ or array.size == 0:
+        return array
+    if np.issubdtype(array.dtype, np.integer):
+        bad = (array > _FLOAT32_INTEGERS) | (array < -_FLOAT32_INTEGERS)
+        limit = "+-2**24, the integers float32 holds exactly"
+    else:
+        magnitude = np.abs(array.astype(np.float64))
+        bad = np.isfinite(magnitude) & (magnitude > _FLOAT32_MAX)
+        limit = "+-3.4e38, the range of float32"
+    if bad.any():
+        flat = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}{_index(flat, array.shape)} = {array.flat[flat].item()!r} is "
+                         f"beyond {limit}")
+    return array

@@ -9,6 +9,9 @@ offsets from it; the kernels only ever see the offsets.
 """
 from __future__ import annotations
 
+import math
+import zipfile
+import zlib
 from pathlib import Path
 from typing import NamedTuple
 
@@ -16,7 +19,7 @@ import numpy as np
 
 from . import _checks
 from ._aligned import aligned_zeros
-from ._time import as_origin, bucket, earliest, to_absolute, to_offsets
+from ._time import TIME_LIMIT, as_origin, bucket, checked_offsets, earliest, to_absolute, warn_time_scale
 
 KEYPOINT_FIELDS = ("x", "y", "size", "angle", "response", "octave")
 _FORMAT_VERSION = 1
@@ -106,8 +109,10 @@ class History:
         feature_map = _checks.as_indices("feature_map", feature_map, num_maps)
         _checks.check_same("len(feature_map)", len(feature_map), "states.shape[0]", len(states))
         origin = earliest(visit_times, visit_mask) if origin is None else as_origin("origin", origin)
-        return cls(states, to_offsets(np.where(visit_mask, visit_times, 0), origin), visit_mask,
-                   origin, feature_map, _keypoints(keypoints, len(states)), _ids(ids, len(states)))
+        offsets = checked_offsets("visit_times", visit_times, origin, visit_mask)
+        warn_time_scale("visit_times", visit_times, visit_mask, num_steps)
+        return cls(states, offsets, visit_mask, origin, feature_map,
+                   _keypoints(keypoints, len(states)), _ids(ids, len(states)))
 
     @classmethod
     def from_events(cls, times, states, mask=None, origin=None, keypoints=None, ids=None) -> "History":
@@ -122,8 +127,10 @@ class History:
                              "they must agree")
         states = _checks.as_states("states", states)
         origin = earliest(times, mask) if origin is None else as_origin("origin", origin)
-        return cls(states, to_offsets(np.where(mask, times, 0), origin), mask, origin, None,
-                   _keypoints(keypoints, len(states)), _ids(ids, len(states)))
+        offsets = checked_offsets("times", times, origin, mask)
+        warn_time_scale("times", times, mask, times.shape[1])
+        return cls(states, offsets, mask, origin, None, _keypoints(keypoints, len(states)),
+                   _ids(ids, len(states)))
 
     # -- views --------------------------------------------------------------------------------------
 
@@ -294,7 +301,7 @@ class History:
         states = _checks.as_numeric("states", states, ndim=1)
         _checks.check_same("len(states)", len(states), "num_features", self.num_features)
         states = _checks.as_states("states", states)
-        offsets = to_offsets(np.where(visited, times, 0), self._origin)
+        offsets = checked_offsets("times", times, self._origin, visited)
         return self._replace(
             states=np.concatenate([self._states, states[:, None]], axis=1),
             offsets=np.concatenate([self._offsets, offsets[:, None]], axis=1),
@@ -317,21 +324,103 @@ class History:
 
     @classmethod
     def load(cls, path) -> "History":
-        """Read a file written by `save`."""
+        """Read a file written by `save`, validated as the builders validate; a ValueError names
+        the file for anything damaged or inconsistent."""
+        fields = _read_arrays(path)
         try:
-            with np.load(Path(path), allow_pickle=False) as data:
-                fields = {key: data[key] for key in data.files}
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{path}: not a tempjax history file ({error})") from None
-        missing = {"format_version", "origin", "states", "offsets", "mask"} - fields.keys()
-        if missing:
-            raise ValueError(f"{path}: not a tempjax history file (missing {sorted(missing)})")
-        if int(fields["format_version"]) > _FORMAT_VERSION:
-            raise ValueError(f"{path}: written by a newer tempjax (format "
-                             f"{int(fields['format_version'])})")
-        return cls(fields["states"].astype(np.int8), fields["offsets"].astype(np.float32),
-                   fields["mask"].astype(bool), int(fields["origin"]), fields.get("feature_map"),
-                   fields.get("keypoints"), fields.get("ids"))
+            return _validated(fields)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{path}: not a tempjax history file, or a damaged one: {error}") from None
+
+
+_REQUIRED = ("format_version", "origin", "states", "offsets", "mask")
+_OPTIONAL = ("feature_map", "keypoints", "ids")
+_HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
+                   (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def _read_arrays(path) -> dict:
+    """The arrays of an .npz history, each member's declared size checked against the archive's
+    before anything is allocated; damage of any kind is a ValueError naming the file."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = {info.filename: info for info in archive.infolist()}
+            for name in members:
+                if not name.endswith(".npy") or name[:-4] not in _REQUIRED + _OPTIONAL:
+                    raise ValueError(f"unexpected member {name!r}")
+            missing = [key for key in _REQUIRED if key + ".npy" not in members]
+            if missing:
+                raise ValueError(f"missing {missing}")
+            fields = {}
+            for name, info in members.items():
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    if version not in _HEADER_READERS:
+                        raise ValueError(f"{name} has an unknown .npy version {version}")
+                    shape, _, dtype = _HEADER_READERS[version](member)
+                    if dtype.hasobject:
+                        raise ValueError(f"{name} holds Python objects")
+                    declared = math.prod(shape) * dtype.itemsize
+                    if declared > info.file_size:
+                        raise ValueError(f"{name} declares {shape} of {dtype} ({declared} bytes) "
+                                         f"in a member of {info.file_size} bytes")
+                with archive.open(info) as member:
+                    fields[name[:-4]] = np.lib.format.read_array(member, allow_pickle=False)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a folder, not a tempjax history file") from None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error,
+            MemoryError, NotImplementedError, RuntimeError) as error:
+        raise ValueError(f"{path}: not a tempjax history file ({error})") from None
+    return fields
+
+
+def _validated(fields: dict) -> History:
+    version = _scalar_integer("format_version", fields["format_version"])
+    if version > _FORMAT_VERSION:
+        raise ValueError(f"written by a newer tempjax (format {version})")
+    if version < 1:
+        raise ValueError(f"format_version = {version} is not a tempjax format")
+    origin = _scalar_integer("origin", fields["origin"])
+    states = _checks.as_states("states", _checks.as_numeric("states", fields["states"], ndim=2))
+    offsets = _checks.as_numeric("offsets", fields["offsets"], ndim=2)
+    feature_map = fields.get("feature_map")
+    if feature_map is None:
+        rows_shape = states.shape
+    else:
+        rows_shape = (len(_checks.as_numeric("mask", fields["mask"], ndim=2)), states.shape[1])
+    if offsets.shape != rows_shape:
+        raise ValueError(f"offsets has shape {offsets.shape}, expected {rows_shape}")
+    mask = _checks.as_mask("mask", fields["mask"], rows_shape)
+    _checks.check_finite("offsets", offsets, where=mask)
+    if feature_map is not None:
+        feature_map = _checks.as_indices("feature_map", feature_map, rows_shape[0])
+        _checks.check_same("len(feature_map)", len(feature_map), "states.shape[0]", len(states))
+    # The offsets must be float32 values (as saved) and their absolute times within range.
+    exact = offsets.astype(np.float64)
+    rounded = exact.astype(np.float32)
+    if not np.array_equal(np.where(mask, rounded, 0), np.where(mask, exact, 0)):
+        raise ValueError("offsets are not float32 values")
+    if not -TIME_LIMIT <= origin <= TIME_LIMIT:
+        raise ValueError(f"origin = {origin} s is beyond +-2**53 s, the times tempjax holds")
+    absolute = to_absolute(rounded, origin)
+    beyond = mask & (np.abs(absolute) > TIME_LIMIT)
+    if beyond.any():
+        raise ValueError(f"offsets put times beyond +-2**53 s (origin {origin} s, offset "
+                         f"{float(rounded[beyond][0])!r} s)")
+    warn_time_scale("times", absolute, mask, states.shape[1])
+    return History(states, rounded, mask, origin, feature_map,
+                   _keypoints(fields.get("keypoints"), len(states)),
+                   _ids(fields.get("ids"), len(states)))
+
+
+def _scalar_integer(name: str, value: np.ndarray) -> int:
+    if value.shape != () or not np.issubdtype(value.dtype, np.integer):
+        raise ValueError(f"{name} must be an integer scalar, got {value.dtype} of shape "
+                         f"{value.shape}")
+    return int(value)
 
 
 def pad_observations(obs: Observations, num_features: int) -> Observations:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _checks, _sharding
-from .._time import as_origin, bucket, to_offsets
+from .._time import PREDICTION_LIMIT, as_origin, bucket, checked_offsets
 from ..history import History, Observations
 
 
@@ -164,6 +164,17 @@ def make_model(name: str, params: dict, kernel: Kernel,
             raise TypeError(f"{name}.init takes no options, got {', '.join(sorted(options))}")
         return None, {}
 
+    stats_types = []
+
+    def check_state(state) -> None:
+        _check_state(state)
+        if not stats_types:  # the type of this model's statistics, traced once
+            stats_types.append(type(jax.eval_shape(
+                lambda: kernel.init(bucket(1), **initial(1)[1]))))
+        if type(state.stats) is not stats_types[0]:
+            raise TypeError(f"state holds {type(state.stats).__name__} statistics, not those of "
+                            f"a {name} model: pass a state made by this model's init/update")
+
     def init(num_features, **options) -> ModelState:
         num_features = _checks.count("num_features", num_features)
         reference, arrays = initial(num_features, **options)
@@ -171,7 +182,7 @@ def make_model(name: str, params: dict, kernel: Kernel,
         return ModelState(init_compiled(bucket(num_features), **arrays), clock, num_features)
 
     def update(state: ModelState, history: History) -> ModelState:
-        _check_state(state)
+        check_state(state)
         _check_history(history)
         _checks.check_same("history.num_features", history.num_features,
                            "state.num_features", state.num_features)
@@ -185,7 +196,7 @@ def make_model(name: str, params: dict, kernel: Kernel,
         return ModelState(update_compiled(state.stats, obs), clock, state.num_features)
 
     def predict(state: ModelState, times) -> jax.Array:
-        _check_state(state)
+        check_state(state)
         offsets, scalar = prediction_offsets(times, state.reference)
         scores = predict_compiled(state.stats, jnp.asarray(_pad_queries(offsets)))
         return _slice_scores(scores, state.num_features, len(offsets), scalar)
@@ -241,7 +252,8 @@ def prediction_offsets(times, reference: int | None) -> tuple[np.ndarray, bool]:
         raise ValueError(f"times must be a scalar or a 1-D array, got shape {array.shape}")
     _checks.check_finite("times", array)
     scalar = array.ndim == 0
-    return to_offsets(np.atleast_1d(array), reference or 0), scalar
+    return checked_offsets("times", np.atleast_1d(array), reference or 0,
+                           limit=PREDICTION_LIMIT), scalar
 
 
 def _slice_scores(scores: jax.Array, num_features: int, num_queries: int, scalar: bool):
