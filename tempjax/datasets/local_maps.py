@@ -86,6 +86,11 @@ def read_local_map(path) -> LocalMap:
     if ratings is not None and len(ratings) != len(keypoints):
         raise ValueError(f"{path}: {len(keypoints)} keypoints but {len(ratings)} ratings; they "
                          "must agree")
+    bad = ~np.isfinite(keypoints)
+    if bad.any():
+        row, column = np.argwhere(bad)[0]
+        raise ValueError(f"{path}: Keypoints[{row}][{column}] = {keypoints[row, column]!r} is not "
+                         "finite")
     if descriptors.dtype not in (np.uint8, np.float32):
         descriptors = descriptors.astype(np.float32)
     name = _MAP_NAME.match(path.stem)
@@ -129,7 +134,7 @@ def _numbers(path: Path, node, key: str) -> np.ndarray | None:
             values.append(item.real())
         return np.array(values, np.float64)
     if node.isMap():
-        matrix = node.mat()
+        matrix = _mat(path, node, key)
         if matrix is not None:
             return np.asarray(matrix, np.float64).reshape(-1)
     raise ValueError(f"{path}: {key!r} is neither a sequence of numbers nor a matrix")
@@ -141,12 +146,45 @@ def _matrix(path: Path, storage, key: str, required: bool) -> np.ndarray | None:
         if required:
             raise ValueError(f"{path}: no {key!r} entry")
         return None
-    matrix = node.mat() if node.isMap() else None
+    matrix = _mat(path, node, key) if node.isMap() else None
     if matrix is None:
         raise ValueError(f"{path}: {key!r} is not an OpenCV matrix")
     if matrix.ndim == 1:
         matrix = matrix.reshape(-1, 1)
     return matrix
+
+
+# Matrices stored other than as a list of numbers (base64) are read up to this many elements.
+_MAX_ELEMENTS = 1 << 28
+
+
+def _mat(path: Path, node, key: str) -> np.ndarray | None:
+    """node.mat() of an OpenCV matrix entry, its declared size checked against its data first
+    (OpenCV would otherwise try to allocate what the header declares) and OpenCV's errors given
+    as ValueError naming the file and key."""
+    sizes = []
+    for field in ("rows", "cols"):
+        item = node.getNode(field)
+        if not item.isInt() or item.real() < 0:
+            raise ValueError(f"{path}: {key!r} is not an OpenCV matrix ({field!r} is not a "
+                             "non-negative integer)")
+        sizes.append(int(item.real()))
+    kind = node.getNode("dt")
+    channels = re.match(r"\s*(\d*)", kind.string() if kind.isString() else "").group(1)
+    declared = sizes[0] * sizes[1] * (int(channels) if channels else 1)
+    data = node.getNode("data")
+    stored = data.size() if data.isSeq() else None
+    if stored is not None and declared != stored:
+        raise ValueError(f"{path}: {key!r} declares {sizes[0]} x {sizes[1]} x "
+                         f"{int(channels) if channels else 1} values but holds {stored}")
+    if stored is None and declared > _MAX_ELEMENTS:
+        raise ValueError(f"{path}: {key!r} declares {declared} values, more than the "
+                         f"{_MAX_ELEMENTS} read from a file")
+    try:
+        return node.mat()
+    except (cv2.error, SystemError, MemoryError) as error:
+        raise ValueError(f"{path}: {key!r} is not a readable OpenCV matrix "
+                         f"({_reason(error)})") from None
 
 
 def write_local_map(path, features: ImageFeatures, image=None, ratings=None,

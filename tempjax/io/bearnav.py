@@ -6,11 +6,13 @@ different numbers of pairs; the history is read in the event layout.
 """
 from __future__ import annotations
 
+import codecs
 import math
 from pathlib import Path
 
 import numpy as np
 
+from .._time import TIME_LIMIT
 from ..history import KEYPOINT_FIELDS, History
 
 _HEAD = 1 + len(KEYPOINT_FIELDS)
@@ -20,9 +22,13 @@ def read_history(path) -> History:
     """Read a BearNav history file; a malformed line raises ValueError with its line number."""
     path = Path(path)
     ids, keypoints, times, states = [], [], [], []
-    with open(path, encoding="utf-8") as file:
-        for number, line in enumerate(file, start=1):
-            fields = line.split()
+    try:
+        file = open(path, "rb")
+    except OSError as error:
+        raise ValueError(f"{path}: cannot be read ({error.strerror or error})") from None
+    with file:
+        for number, raw in enumerate(file, start=1):
+            fields = _decoded(path, number, raw).split()
             if not fields:
                 continue
             feature_id, point, feature_times, feature_states = _parse_line(path, number, fields)
@@ -44,6 +50,17 @@ def read_history(path) -> History:
                                ids=np.array(ids))
 
 
+def _decoded(path, number: int, raw: bytes) -> str:
+    """A line as text: UTF-8, without the byte-order mark some editors put first."""
+    if number == 1 and raw.startswith(codecs.BOM_UTF8):
+        raw = raw[len(codecs.BOM_UTF8):]
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}, line {number}: byte {raw[error.start]:#04x} at byte "
+                         f"{error.start + 1} of the line is not UTF-8 text") from None
+
+
 def _parse_line(path, number, fields):
     where = f"{path}, line {number}"
     if len(fields) < _HEAD:
@@ -56,7 +73,7 @@ def _parse_line(path, number, fields):
     point = [_number(where, column + 2, name, fields[column + 1])
              for column, name in enumerate(KEYPOINT_FIELDS)]
     pairs = fields[_HEAD:]
-    feature_times = [_number(where, _HEAD + 2 * k + 1, f"time of observation {k + 1}", text)
+    feature_times = [_time(where, _HEAD + 2 * k + 1, k + 1, text)
                      for k, text in enumerate(pairs[0::2])]
     feature_states = [_state(where, _HEAD + 2 * k + 2, k + 1, text)
                       for k, text in enumerate(pairs[1::2])]
@@ -70,6 +87,15 @@ def _number(where, column, name, text) -> float:
         raise ValueError(f"{where}, field {column} ({name}): {text!r} is not a number") from None
     if not math.isfinite(value):
         raise ValueError(f"{where}, field {column} ({name}): {text!r} is not finite")
+    return value
+
+
+def _time(where, column, observation, text) -> float:
+    value = _number(where, column, f"time of observation {observation}", text)
+    if abs(value) > TIME_LIMIT:
+        raise ValueError(f"{where}, field {column} (time of observation {observation}): "
+                         f"{text!r} s is beyond +-2**53 s, the times tempjax holds (seconds, not "
+                         "milliseconds or nanoseconds?)")
     return value
 
 
