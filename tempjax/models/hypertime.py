@@ -46,7 +46,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.linalg import solve_triangular
 
 from .. import _checks
 from .._phase import period_table, reduced_angle, take, unit_phasor
@@ -288,12 +287,33 @@ def _start_means(points, membership, angle, counts, components: int):
 
 
 def _factors(covariance, regularization: float):
-    """(whitening, log_scale) of regularised covariances [..., D, D]."""
+    """(whitening, log_scale) of regularised covariances [..., D, D].
+
+    The Cholesky factor L and its inverse are unrolled over the (static, small) dimensions, so
+    every step is elementwise across the batch of matrices: XLA's batched factorisation and
+    triangular solve of 4 x 4 matrices are about six times slower on the CPU.
+    """
     dimensions = covariance.shape[-1]
-    eye = jnp.eye(dimensions, dtype=covariance.dtype)
-    factor = jnp.linalg.cholesky(covariance + regularization * eye)
-    whitening = solve_triangular(factor, jnp.broadcast_to(eye, factor.shape), lower=True)
-    log_det = jnp.sum(jnp.log(jnp.diagonal(factor, axis1=-2, axis2=-1)), axis=-1)
+    factor = [[None] * dimensions for _ in range(dimensions)]
+    for i in range(dimensions):
+        for j in range(i + 1):
+            value = covariance[..., i, j] + (regularization if i == j else 0.0)
+            for k in range(j):
+                value = value - factor[i][k] * factor[j][k]
+            factor[i][j] = jnp.sqrt(value) if i == j else value / factor[j][j]
+    inverse = [[None] * dimensions for _ in range(dimensions)]
+    zero = jnp.zeros_like(covariance[..., 0, 0])
+    for i in range(dimensions):
+        inverse[i][i] = 1.0 / factor[i][i]
+        for j in range(i):
+            value = zero
+            for k in range(j, i):
+                value = value + factor[i][k] * inverse[k][j]
+            inverse[i][j] = -value * inverse[i][i]
+    whitening = jnp.stack([jnp.stack([inverse[i][j] if j <= i else zero
+                                      for j in range(dimensions)], axis=-1)
+                           for i in range(dimensions)], axis=-2)
+    log_det = sum(jnp.log(factor[i][i]) for i in range(dimensions))
     return whitening, -log_det - dimensions * _HALF_LOG_TAU
 
 
