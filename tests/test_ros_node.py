@@ -21,6 +21,7 @@ import tempjax as tj
 from tempjax import heading, strategies, vision
 from tempjax.datasets.grief import DAY, load_grief
 from tempjax.datasets.local_maps import write_local_map
+from tempjax.ros.navigation_frame import navigate
 
 from conftest import data_dir
 
@@ -104,10 +105,11 @@ def ros(tmp_path_factory):
     port = _free_port()
     env = dict(os.environ, ROS_MASTER_URI=f"http://127.0.0.1:{port}", ROS_IP="127.0.0.1",
                ROS_HOSTNAME="127.0.0.1", ROS_HOME=str(home), ROS_LOG_DIR=str(home / "log"),
-               TEMPJAX_CACHE=str(tmp_path_factory.mktemp("cache")),
-               # The nodes share the suite's persistent XLA compilation cache (conftest.py).
-               JAX_COMPILATION_CACHE_DIR=str(jax.config.jax_compilation_cache_dir),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
+               TEMPJAX_CACHE=str(tmp_path_factory.mktemp("cache")))
+    if jax.config.jax_compilation_cache_dir:
+        # The nodes share the suite's persistent XLA compilation cache (conftest.py).
+        env.update(JAX_COMPILATION_CACHE_DIR=str(jax.config.jax_compilation_cache_dir),
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.2")
     for name in ("ROS_MASTER_URI", "ROS_IP", "ROS_HOSTNAME", "ROS_HOME", "ROS_LOG_DIR"):
         os.environ[name] = env[name]
     master = Master(port, env)
@@ -268,16 +270,15 @@ def test_navigator_heading_matches_the_offline_pipeline(ros, route, tmp_path):
                       step=view.shape[1], data=view.tobytes())
         image.header.stamp = rospy.Time(int(route["time"]))
         before = tj.read_history(history).num_observations
-        frames = _publish(rospy, "/image", Image, image)
+        camera = _publish(rospy, "/image", Image, image)
         info = infos.wait(1, STARTUP, "navigationInfo\n" + node.output())
         command = commands.wait(1, 10, "/cmd")
-        del frames
+        camera.unregister()
 
         selected, _ = _offline_selection(route, route["history"], PLACE - 1)
         map_features = route["features"][PLACE - 1]
         chosen = vision.ImageFeatures(map_features.keypoints[selected],
                                       map_features.descriptors[selected])
-        from tempjax.ros.navigation_frame import navigate
         offline = navigate(chosen, view, SETTINGS)
         offline_error = abs(offline.shift - route["truth"])
         assert offline_error < 30.0  # the pair is one the offline pipeline gets right
@@ -322,7 +323,6 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
         # matches against them, voted as the navigator votes.
         chosen = vision.ImageFeatures(map_features.keypoints[selected],
                                       map_features.descriptors[selected])
-        from tempjax.ros.navigation_frame import navigate
         frame = navigate(chosen, route["view"], SETTINGS)
         stamp = int(route["time"])
         info = msg.NavigationInfo(map=published, mapMatchEval=frame.labels.tolist(),
