@@ -321,16 +321,16 @@ def test_perpetua_matches_the_original_on_the_room_data(ref, split):
     take = np.pad(call_states, (0, padding)), np.pad(call_features, (0, padding))
     stats = jax.tree_util.tree_map(lambda a: a[take], states)
     queries = np.pad(call_queries, ((0, padding), (0, 0)), mode="edge")
-    belief, mode, weights, best_belief = predict_states(
-        stats, jnp.asarray(queries, jnp.float32), families, num_steps, True)
+    belief, mode, weights, best_belief = (np.asarray(a) for a in predict_states(
+        stats, jnp.asarray(queries, jnp.float32), families, num_steps, True))
     expected = {name: ref[f"{key}_grid_{name}"] for name in ("belief", "states", "best")}
     got = {"belief": np.zeros((8, len(grid), 4)), "states": np.zeros((8, len(grid), 4), int),
            "best": np.zeros((8, len(grid)))}
     for row, (feature, points) in enumerate(zip(call_features, call_points)):
         keep = points >= 0
-        got["belief"][feature, points[keep]] = np.asarray(belief[row])[keep]
-        got["states"][feature, points[keep]] = np.asarray(mode[row])[keep]
-        got["best"][feature, points[keep]] = np.asarray(best_belief[row])[keep]
+        got["belief"][feature, points[keep]] = belief[row][keep]
+        got["states"][feature, points[keep]] = mode[row][keep]
+        got["best"][feature, points[keep]] = best_belief[row][keep]
     everywhere = np.ones((8, len(grid)), bool)
     assert_close(got["belief"], expected["belief"], ROOM, everywhere[..., None],
                  f"{key} grid_belief")

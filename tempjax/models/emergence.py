@@ -8,7 +8,7 @@ the component with the largest posterior weight. The recursion is in `_mixture_f
 from __future__ import annotations
 
 from ._mixture_filter import filter_model
-from ._survival import SurvivalPrior, as_prior, exponential_prior, lognormal_prior, weibull_prior
+from ._survival import SurvivalPrior, as_prior, exponential_prior, lognormal_prior
 from .base import TemporalModel
 from .persistence import _check_time_order, _parameter, _probability
 from .registry import ModelSpec, Option, number_or_numbers, register
@@ -35,9 +35,7 @@ register(ModelSpec(
     "emergence", emergence,
     options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
              Option("P_F", number_or_numbers, "probability of detecting an absent feature")),
-    examples={"emergence_single_lognormal": {"prior": lognormal_prior(11.0, 1.0)},
-              "emergence_mixture_weibull": {
-                  "prior": weibull_prior([0.8, 2.0], [3600.0, 86400.0], [0.3, 0.7]),
-                  "P_M": 0.2, "P_F": 0.05}},
+    examples={"emergence_mixture_lognormal": {
+        "prior": lognormal_prior([8.0, 11.0], [1.0, 0.5], [0.3, 0.7])}},
     invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"P_F": [0.1, float("nan")]}),
     tolerance=1e-5))

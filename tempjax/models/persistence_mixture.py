@@ -38,8 +38,8 @@ register(ModelSpec(
     "persistence_mixture", persistence_mixture,
     options=(Option("P_M", number_or_numbers, "probability of missing a present feature"),
              Option("P_F", number_or_numbers, "probability of detecting an absent feature")),
-    examples={"persistence_mixture_exponential": {},
-              "persistence_single_weibull": {"prior": weibull_prior(1.5, 86400.0),
-                                             "P_M": 0.2, "P_F": 0.05}},
+    examples={"persistence_mixture_weibull": {
+        "prior": weibull_prior([0.8, 1.5], [3600.0, 86400.0], [0.4, 0.6]), "P_M": 0.2,
+        "P_F": 0.05}},
     invalid=({"P_M": 1.5}, {"P_F": -0.1}, {"P_M": [0.1, 2.0]}),
     tolerance=1e-5))
