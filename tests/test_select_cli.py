@@ -52,3 +52,23 @@ def test_bad_arguments_are_clean_errors(history_file, tmp_path, capsys, argument
     assert main(command) == 2
     assert re.search(message, capsys.readouterr().err)
     assert not (tmp_path / "s.npz").exists()
+
+
+def test_quantile_with_ties_broken_keeps_exactly_its_share(history_file, tmp_path, capsys):
+    path, history = history_file
+    out = tmp_path / "selected.npz"
+    assert main(["select", str(path), "--model", "sum", "--strategy", "quantile:0.75",
+                 "--ties", "break", "--at", "2024-04-04T09:30", "--out", str(out)]) == 0
+    model = tj.models.sum()
+    scores = np.asarray(model.predict(tj.fit(model, history), tj._time.parse_time(
+        "2024-04-04T09:30")))
+    response = None if history.keypoints is None else history.keypoints[:, 4]
+    expected = tj.strategies.quantile(scores, 0.75, history.feature_map, history.num_maps,
+                                      ties="break", response=response)
+    with np.load(out) as written:
+        np.testing.assert_array_equal(written["selected"], np.asarray(expected))
+        assert np.bincount(history.feature_map[written["selected"]]).tolist() == [4] * 4
+        assert str(written["strategy"]) == "quantile(p=0.75, ties=break)"
+    assert main(["select", str(path), "--model", "sum", "--strategy", "n_best:3", "--ties",
+                 "break", "--at", "2024-04-04T09:30", "--out", str(out)]) == 2
+    assert "--ties is an option of the quantile strategy" in capsys.readouterr().err

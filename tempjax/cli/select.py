@@ -25,6 +25,10 @@ def register(commands) -> None:
     parser.add_argument("--strategy", required=True, metavar="STRATEGY",
                         help="all, n_best:N, quantile:P (P = the fraction discarded) or "
                              "monte_carlo:N")
+    parser.add_argument("--ties", choices=("keep", "break"), default="keep",
+                        help="quantile only: keep every score tied at the quantile (the thesis' "
+                             "rule, default) or keep exactly ceil((1 - P) n) per map, ties "
+                             "broken by the keypoints' detector response, then the index")
     parser.add_argument("--at", required=True, metavar="TIME",
                         help="time of the traversal: unix seconds or an ISO 8601 date (UTC unless "
                              "it says otherwise)")
@@ -50,12 +54,21 @@ def run(args) -> int:
     time = parse_time(args.at)
     scores = np.asarray(model.predict(tj.fit(model, history), time))
     groups = history.feature_map
-    selected = np.asarray(strategy.select(scores, groups, history.num_maps,
-                                          jax.random.key(args.seed)))
+    if args.ties == "break" and strategy.kind != "quantile":
+        raise ValueError(f"--ties is an option of the quantile strategy, not of {strategy.label}")
+    if args.ties == "break":
+        response = None if history.keypoints is None else history.keypoints[:, 4]
+        selected = np.asarray(tj.strategies.quantile(
+            scores, float(np.asarray(strategy.parameter)), groups, history.num_maps,
+            ties="break", response=response))
+    else:
+        selected = np.asarray(strategy.select(scores, groups, history.num_maps,
+                                              jax.random.key(args.seed)))
     arrays = dict(selected=selected, scores=scores, time=np.float64(time),
                   model=np.array(model.name),
                   params=np.array(json.dumps(model.params, default=_plain)),
-                  strategy=np.array(strategy.label))
+                  strategy=np.array(strategy.label if args.ties == "keep"
+                                    else f"{strategy.label[:-1]}, ties=break)"))
     if groups is not None:
         arrays["feature_map"] = groups
     if history.ids is not None:
