@@ -111,6 +111,15 @@ def positive(name: str, value) -> float:
     return value
 
 
+def within(name: str, value, low: float, high: float, unit: str = "") -> float:
+    """A real number in [low, high] (the range the float32 kernels compute correctly)."""
+    value = real(name, value)
+    if not low <= value <= high:
+        raise ValueError(f"{name} = {value!r}{unit} is outside the supported range "
+                         f"[{low:.6g}, {high:.6g}]{unit}")
+    return value
+
+
 def non_negative(name: str, value) -> float:
     value = real(name, value)
     if not value >= 0:

@@ -43,6 +43,12 @@ __all__ = ["fremen", "fremen_components", "fremen_spectrum", "fremen_fit_predict
            "fremen_order_errors", "FremenComponents", "FremenKernel", "OrderErrors"]
 
 SHORTEST_DEFAULT_PERIOD = 7200
+# The supported candidate periods: at most MAX_CANDIDATES of them (the statistics hold two float32
+# sums per feature and period), each within PERIOD_RANGE seconds, where its float32 constants
+# (the period, 2 pi / P) are finite and predictions within 2**31 s of the reference resolve it.
+MAX_CANDIDATES = 8192
+PERIOD_RANGE = (1.0, float(1 << 31))
+MAX_PERIOD_RANGE = (SHORTEST_DEFAULT_PERIOD, (MAX_CANDIDATES + 1) * SHORTEST_DEFAULT_PERIOD - 1)
 # Times per block of the spectral sums, tile rows per batch, features per map tile, features per
 # block of the per-feature stages: a batch's phasors and products stay within the L2 cache (tuned
 # on the CPU; the GPU is not sensitive to them).
@@ -139,6 +145,11 @@ def fremen(order: int = 2, max_period: int = 604800, periods=None,
             raise ValueError(f"max_period must be >= {SHORTEST_DEFAULT_PERIOD} s, so that there is "
                              f"a candidate period (max_period // k for k = 1 .. max_period // "
                              f"{SHORTEST_DEFAULT_PERIOD}), got {max_period}")
+        if max_period > MAX_PERIOD_RANGE[1]:
+            raise ValueError(f"max_period = {max_period} s is outside the supported range "
+                             f"[{MAX_PERIOD_RANGE[0]}, {MAX_PERIOD_RANGE[1]}] s (at most "
+                             f"{MAX_CANDIDATES} candidate periods); give explicit periods for "
+                             "longer ones")
         candidates = default_periods(max_period)
     else:
         candidates = _candidate_periods(periods)
@@ -638,11 +649,18 @@ def _candidate_periods(periods) -> np.ndarray:
     if array.ndim != 1 or len(array) == 0:
         raise ValueError(f"periods must be a non-empty 1-D list of seconds, got shape "
                          f"{array.shape}")
+    if len(array) > MAX_CANDIDATES:
+        raise ValueError(f"periods has {len(array)} entries; at most {MAX_CANDIDATES} are "
+                         "supported")
     array = array.astype(np.float64)
     _checks.check_finite("periods", array)
     bad = np.flatnonzero(array <= 0)
     if len(bad):
         raise ValueError(f"periods[{bad[0]}] = {float(array[bad[0]])!r} is not > 0")
+    bad = np.flatnonzero((array < PERIOD_RANGE[0]) | (array > PERIOD_RANGE[1]))
+    if len(bad):
+        raise ValueError(f"periods[{bad[0]}] = {float(array[bad[0]])!r} s is outside the "
+                         f"supported range [1, 2**31] s")
     values, counts = np.unique(array, return_counts=True)
     if (counts > 1).any():
         repeated = float(values[counts > 1][0])
@@ -692,7 +710,8 @@ register(ModelSpec(
     invalid=({"order": -1}, {"periods": [86400.0, 0.0]}, {"periods": [86400.0, -3600.0]},
              {"periods": [3600.0, float("nan")]}, {"periods": [3600.0, 3600.0]},
              {"periods": []}, {"max_period": 3600}, {"order": 85}, {"clip": (0.9, 0.1)},
-             {"clip": (-0.1, 0.9)}, {"clip": (0.1, 1.5)}, {"clip": (0.1, float("nan"))}),
+             {"clip": (-0.1, 0.9)}, {"clip": (0.1, 1.5)}, {"clip": (0.1, float("nan"))},
+             {"max_period": 10**11}, {"periods": [86400.0, 1e39]}),
     # The contract's histories have fractional times up to 14 days from their origins, where
     # float32 offsets are 0.06 s apart; through a 2-hour period that moves a prediction by ~2e-5
     # when visits are rebased onto another origin. Integer-second times are exact (test_fremen.py).

@@ -20,6 +20,8 @@ from .registry import ModelSpec, Option, number, register
 
 __all__ = ["time_histogram"]
 
+MAX_BINS = 1 << 20  # a week in seconds is 604800 bins
+
 
 class HistogramStats(NamedTuple):
     """observed: [F, B] int32 observations per bin; matched: [F, B] int32 those with state +1."""
@@ -34,6 +36,9 @@ def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> Tempor
     period = _checks.positive("period", period)
     bin_width = _checks.positive("bin_width", bin_width)
     bins = round(period / bin_width)
+    if bins > MAX_BINS:
+        raise ValueError(f"period / bin_width = {period / bin_width:.6g} bins is outside the "
+                         f"supported range [1, {MAX_BINS}] (the counts are [features, bins])")
     if bins < 1 or abs(bins * bin_width - period) > 1e-9 * period:
         raise ValueError(f"period = {period!r} must be a multiple of bin_width = {bin_width!r}")
 
@@ -70,4 +75,5 @@ register(ModelSpec(
     options=(Option("period", number, "seconds of the period the bins divide (a week)"),
              Option("bin_width", number, "seconds per bin (period must be a multiple)")),
     examples={"time_histogram": {"bin_width": 3600.0}},
-    invalid=({"period": 0.0}, {"bin_width": -1.0}, {"bin_width": 7000.0})))
+    invalid=({"period": 0.0}, {"bin_width": -1.0}, {"bin_width": 7000.0},
+             {"period": 1e10, "bin_width": 1.0})))

@@ -29,6 +29,9 @@ class SlidingStats(NamedTuple):
     weights: jax.Array
 
 
+TAU_RANGE = (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))
+
+
 def sliding_average(tau: float = 43200.0) -> TemporalModel:
     """Score = sum_i e^{-(t - t_i)/tau} s_i / sum_i e^{-(t - t_i)/tau}; 0 without observations.
 
@@ -36,6 +39,9 @@ def sliding_average(tau: float = 43200.0) -> TemporalModel:
     score does not depend on t once every observation is in the past.
     """
     tau = _checks.positive("tau", tau)
+    # tau is a float32 on the device: below float32's smallest normal number it is 0 (every
+    # weight NaN), above its largest it is infinite.
+    tau = _checks.within("tau", tau, TAU_RANGE[0], TAU_RANGE[1], " s")
 
     def init(num_features: int) -> SlidingStats:
         zeros = jnp.zeros(num_features, jnp.float32)
@@ -147,4 +153,4 @@ register(ModelSpec(
     "sliding_average", sliding_average,
     options=(Option("tau", number, "time constant in seconds"),),
     examples={"sliding_average": {"tau": 43200.0}},
-    invalid=({"tau": 0.0}, {"tau": -5.0}, {"tau": float("inf")})))
+    invalid=({"tau": 0.0}, {"tau": -5.0}, {"tau": float("inf")}, {"tau": 1e-50})))
