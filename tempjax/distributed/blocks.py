@@ -34,6 +34,7 @@ class Job(NamedTuple):
 
 
 _MODELS: dict = {}
+_ROUTES: dict = {}
 
 
 def model_of(name: str, params: dict):
@@ -44,13 +45,23 @@ def model_of(name: str, params: dict):
     return _MODELS[cache_key]
 
 
+def _route_of(job: Job):
+    """The job's route, opened once per process (its layout is read once)."""
+    from .. import store as history_store
+
+    cache_key = (job.store_url, job.route, job.num_steps)
+    if cache_key not in _ROUTES:
+        _ROUTES.clear()
+        _ROUTES[cache_key] = history_store.open(
+            job.store_url, storage_options=job.storage_options)[job.route]
+    return _ROUTES[cache_key]
+
+
 def run_block(job: Job, block: int) -> int:
     """Score block `block` of the job's route; returns the number of features scored."""
     import zarr
 
-    from .. import store as history_store
-
-    route = history_store.open(job.store_url, storage_options=job.storage_options)[job.route]
+    route = _route_of(job)
     model = model_of(job.model, job.params)
     state = _fitted_state(job, route, model, block)
     scores = np.asarray(model.predict(state, job.times), np.float32).reshape(state.num_features, -1)

@@ -105,8 +105,9 @@ def _job(route, model, times, out, strategy, key, states, storage_options) -> Jo
         if strategy.kind == "monte_carlo" and key is None:
             raise ValueError("the monte_carlo strategy needs a random key")
     key_data = None if key is None else np.asarray(jax.random.key_data(key))
-    store_url, _ = route.url
-    return Job(str(store_url), storage_options, route.name, route.num_steps, model.name,
+    if storage_options is None:
+        storage_options = route.storage_options
+    return Job(route.store_url, storage_options, route.name, route.num_steps, model.name,
                dict(model.params), np.atleast_1d(times).astype(np.float64), str(out), strategy,
                key_data, None if states is None else str(states))
 

@@ -56,10 +56,14 @@ class Store:
         return name in self.routes
 
     def __getitem__(self, name: str) -> Route:
-        if name not in self.routes:
+        try:
+            group = self._group[name] if isinstance(name, str) else None
+        except KeyError:
+            group = None
+        if group is None or "num_steps" not in group.attrs:
             raise ValueError(f"{self.url}: no route {name!r} (routes: "
                              f"{', '.join(self.routes) or 'none'})")
-        return Route(self._group[name], name)
+        return Route(group, name, self.url, self.storage_options)
 
     def route(self, name: str | None = None) -> Route:
         """The route `name`, or the store's only route when `name` is None."""
@@ -72,9 +76,10 @@ class Store:
         return self[routes[0]]
 
     def create(self, name: str, history, block_features: int = DEFAULT_BLOCK_FEATURES,
-               visit_chunk: int = DEFAULT_VISIT_CHUNK) -> Route:
+               visit_chunk: int = DEFAULT_VISIT_CHUNK, compress: bool = True) -> Route:
         """A new route `name` holding `history`: chunks of `block_features` slots of whole maps
-        (more where one map is larger) by `visit_chunk` visits."""
+        (more where one map is larger) by `visit_chunk` visits; `compress`: zstd for the states
+        (about 4x smaller, reads about 2x slower on a local disk)."""
         if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
             raise ValueError(f"route name {name!r} must be a non-empty name without '/' that "
                              "does not start with '.'")
@@ -83,7 +88,7 @@ class Store:
         if name in self:
             raise ValueError(f"{self.url}: route {name!r} exists already")
         return Route.create(self._group.create_group(name), name, history, block_features,
-                            visit_chunk)
+                            visit_chunk, self.url, self.storage_options, compress)
 
     def __repr__(self) -> str:
         return f"Store({self.url!r}, routes={self.routes})"

@@ -30,9 +30,12 @@ _ROW_CHUNK = 1 << 14
 class Route:
     """A route of a `Store` (see `Store.create`, `store[name]`)."""
 
-    def __init__(self, group, name: str):
+    def __init__(self, group, name: str, url: str | None = None,
+                 storage_options: dict | None = None):
         self._group = group
         self.name = name
+        self.store_url = url
+        self.storage_options = storage_options
         attrs = dict(group.attrs)
         if attrs.get("format_version", 0) > FORMAT_VERSION:
             raise ValueError(f"route {name!r}: written by a newer tempjax (format "
@@ -45,7 +48,8 @@ class Route:
 
     @classmethod
     def create(cls, group, name: str, history: History, block_features: int,
-               visit_chunk: int) -> "Route":
+               visit_chunk: int, url: str | None = None, storage_options: dict | None = None,
+               compress: bool = True) -> "Route":
         block_features = _checks.count("block_features", block_features)
         visit_chunk = _checks.count("visit_chunk", visit_chunk)
         if block_features < 1 or visit_chunk < 1:
@@ -66,7 +70,9 @@ class Route:
         def array(key, shape, dtype, chunks):
             return group.create_array(key, shape=shape, dtype=dtype, chunks=chunks, fill_value=0)
 
-        states = array("states", (slots, capacity), "int8", (block, visit_chunk))
+        states = group.create_array("states", shape=(slots, capacity), dtype="int8",
+                                    chunks=(block, visit_chunk), fill_value=0,
+                                    compressors="auto" if compress else None)
         offsets = array("offsets", (rows, capacity), "float32", (row_chunk, visit_chunk))
         mask = array("mask", (rows, capacity), "bool", (row_chunk, visit_chunk))
         array("feature_index", (slots,), "int64", (block,))[:] = packed.feature_index
@@ -108,7 +114,7 @@ class Route:
             format_version=FORMAT_VERSION, layout=history.layout, origin=str(history.origin),
             num_features=history.num_features, num_maps=rows if maps else None,
             num_steps=steps, block_features=block, visit_chunk=visit_chunk))
-        return cls(group, name)
+        return cls(group, name, url, storage_options)
 
     # -- description ----------------------------------------------------------------------------
 
@@ -143,11 +149,6 @@ class Route:
     @property
     def block_features(self) -> int:
         return int(self._attrs["block_features"])
-
-    @property
-    def url(self):
-        """Where the route's store lives (path or URL) and the route's name, for workers."""
-        return self._group.store, self.name
 
     def block_rows(self, block: int) -> slice:
         """The maps (event layout: features) of block `block`."""
