@@ -6,5 +6,5 @@ installed with the package). Each module `bench_<name>.py` has
 """
 
 # Benchmark modules, by the name `python -m benchmarks NAME` takes.
-BENCHMARKS = ["counting", "fremen", "persistence", "periodic", "strategies", "heading", "repeat", "scale"]
-              "brief", "perpetua"]
+BENCHMARKS = ["counting", "fremen", "persistence", "periodic", "strategies", "heading", "repeat",
+              "brief", "perpetua", "scale"]
