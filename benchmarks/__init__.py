@@ -7,4 +7,4 @@ installed with the package). Each module `bench_<name>.py` has
 
 # Benchmark modules, by the name `python -m benchmarks NAME` takes.
 BENCHMARKS = ["counting", "fremen", "persistence", "periodic", "strategies", "heading", "repeat",
-              "brief", "perpetua", "scale"]
+              "brief", "perpetua", "scale", "hypertime"]
