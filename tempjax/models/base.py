@@ -169,8 +169,10 @@ def make_model(name: str, params: dict, kernel: Kernel,
     def check_state(state) -> None:
         _check_state(state)
         if not stats_types:  # the type of this model's statistics, traced once
+            # For the state's own number of features: per-feature parameters fix it.
+            features = state.num_features
             stats_types.append(type(jax.eval_shape(
-                lambda: kernel.init(bucket(1), **initial(1)[1]))))
+                lambda: kernel.init(bucket(features), **initial(features)[1]))))
         if type(state.stats) is not stats_types[0]:
             raise TypeError(f"state holds {type(state.stats).__name__} statistics, not those of "
                             f"a {name} model: pass a state made by this model's init/update")
