@@ -22,7 +22,8 @@ import optax
 from jax.scipy.stats import norm
 
 from .._time import bucket
-from ._survival import FAMILIES, SurvivalPrior, check_family
+from ._survival import (FAMILIES, SurvivalPrior, check_family, exponential_prior,
+                        lognormal_prior, weibull_prior)
 
 _STEPS = 600          # Adam steps per fit
 _LEARNING_RATE = 0.05
@@ -156,7 +157,11 @@ def fit_priors(family: str, durations, censored, valid, max_components: int) -> 
                          np.pad(np.ones((1, total), bool), pad), max_components)
         prior = SurvivalPrior(family, *(np.where(empty[:, None], shared, own) for own, shared in
                                         zip(prior[1:], pooled[1:])))
-    return prior
+    # Through the constructors: a fit that went wrong is a ValueError, never a bad prior.
+    if family == "exponential":
+        return exponential_prior(prior.first, prior.weights)
+    build = lognormal_prior if family == "lognormal" else weibull_prior
+    return build(prior.first, prior.second, prior.weights)
 
 
 def _select(family: str, durations, censored, valid, max_components: int) -> SurvivalPrior:
