@@ -80,15 +80,15 @@ def checked_offsets(name: str, times, origin: int, where=None, *,
     valid = np.ones(times.shape, bool) if where is None else np.asarray(where, bool)
     if not valid.any():
         return np.zeros(times.shape, np.float32)
-    origin = int(origin)
-    if not -TIME_LIMIT <= origin <= TIME_LIMIT:
-        raise ValueError(f"origin = {origin} s is beyond +-2**53 s, the times tempjax holds")
     integer = np.issubdtype(times.dtype, np.integer) or times.dtype == np.bool_
     values = times if integer else times.astype(np.float64)
     beyond = valid & ((values > TIME_LIMIT) | (values < -TIME_LIMIT))
     if beyond.any():
         raise ValueError(f"{_first(name, times, beyond)} s is beyond +-2**53 s, the times "
                          "tempjax holds (seconds, not milliseconds or nanoseconds?)")
+    origin = int(origin)
+    if not -TIME_LIMIT <= origin <= TIME_LIMIT:
+        raise ValueError(f"origin = {origin} s is beyond +-2**53 s, the times tempjax holds")
     if integer:
         # In range, so the cast and the subtraction are exact (invalid entries are replaced).
         exact = np.where(valid, values, 0).astype(np.int64) - np.int64(origin)

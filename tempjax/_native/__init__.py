@@ -19,7 +19,9 @@ always run the pure-JAX kernels.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
+import struct
 import threading
 import warnings
 
@@ -140,7 +142,7 @@ def _load() -> bool:
     if switched_off():
         return False
     try:
-        baseline = importlib.import_module(f"{__name__}.{_BASELINE}")
+        baseline = _import(_BASELINE)
     except ImportError as error:
         warnings.warn(f"tempjax's C++ kernels are not built ({error}; the package was installed "
                       "without a C++ compiler?): the pure-JAX kernels run, slower on a CPU. "
@@ -155,11 +157,53 @@ def _load() -> bool:
         if name not in _VARIANTS:
             continue
         try:
-            module = importlib.import_module(f"{__name__}.{_VARIANTS[name]}")
+            module = _import(_VARIANTS[name])
             break
-        except ImportError:
+        except ImportError as error:
+            if "damaged" in str(error):
+                warnings.warn(f"tempjax's {name} C++ kernels are not loaded ({error}); the "
+                              "baseline kernels run", RuntimeWarning, stacklevel=3)
             continue
     for target in _TARGETS:
         _ffi.register_ffi_target(target, module.targets[target], platform="cpu")
     _variant = module.variant
     return True
+
+
+def _import(name: str):
+    """The extension module `name` of this package, imported only where its library file is
+    whole: a truncated shared library would be mapped past its end and kill the process
+    (SIGBUS) on first use, so a damaged one is an ImportError instead."""
+    spec = importlib.util.find_spec(f"{__name__}.{name}")
+    if spec is None or spec.origin is None:
+        raise ImportError(f"No module named {__name__}.{name}")
+    problem = _elf_damage(spec.origin)
+    if problem:
+        raise ImportError(f"{spec.origin} is damaged ({problem}); reinstall tempjax")
+    return importlib.import_module(f"{__name__}.{name}")
+
+
+def _elf_damage(path: str) -> str | None:
+    """Why the ELF library at `path` cannot be whole (its headers reach past its end), or None
+    (also for a file that is not a 64-bit little-endian ELF file, left to the loader)."""
+    with open(path, "rb") as file:
+        header = file.read(64)
+        size = os.fstat(file.fileno()).st_size
+        if len(header) >= 4 and header[:4] != b"\x7fELF":
+            return None
+        if len(header) < 64:
+            return f"{size} bytes, shorter than an ELF header"
+        if header[4:6] != b"\x02\x01":
+            return None
+        phoff, shoff = struct.unpack_from("<QQ", header, 32)
+        phentsize, phnum, shentsize, shnum = struct.unpack_from("<HHHH", header, 54)
+        if phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
+            return f"{size} bytes, less than its headers declare"
+        file.seek(phoff)
+        table = file.read(phnum * phentsize)
+        for index in range(phnum):
+            kind, _, offset, _, _, filesz = struct.unpack_from("<IIQQQQ", table,
+                                                               index * phentsize)
+            if kind == 1 and offset + filesz > size:  # PT_LOAD
+                return f"{size} bytes, less than its segment {index} needs ({offset + filesz})"
+    return None
