@@ -243,3 +243,23 @@ def as_float32_values(name: str, value) -> np.ndarray:
         raise ValueError(f"{name}{_index(flat, array.shape)} = {array.flat[flat].item()!r} is "
                          f"beyond {limit}")
     return array
+
+
+def feature_arrays_problem(keypoints, descriptors, descriptor_dtypes=(np.uint8, np.float32),
+                           keypoint_width: int | None = None) -> str | None:
+    """Why image features read back (e.g. from a cache entry) are inconsistent, or None: keypoints
+    must be a finite float [N, W] array (W = `keypoint_width` where given), descriptors [N, D] of
+    one of `descriptor_dtypes`, with the same N."""
+    keypoints, descriptors = np.asarray(keypoints), np.asarray(descriptors)
+    if keypoints.ndim != 2 or not np.issubdtype(keypoints.dtype, np.floating):
+        return f"keypoints are {keypoints.dtype} of shape {keypoints.shape}, not a float [N, W] array"
+    if keypoint_width is not None and keypoints.shape[1] != keypoint_width:
+        return f"keypoints have {keypoints.shape[1]} columns, not {keypoint_width}"
+    if not np.isfinite(keypoints).all():
+        return "keypoints are not all finite"
+    if descriptors.ndim != 2 or descriptors.dtype not in tuple(map(np.dtype, descriptor_dtypes)):
+        return (f"descriptors are {descriptors.dtype} of shape {descriptors.shape}, not "
+                f"[N, D] of {', '.join(np.dtype(d).name for d in descriptor_dtypes)}")
+    if len(descriptors) != len(keypoints):
+        return f"{len(keypoints)} keypoints but {len(descriptors)} descriptors"
+    return None

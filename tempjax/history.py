@@ -326,7 +326,7 @@ class History:
     def load(cls, path) -> "History":
         """Read a file written by `save`, validated as the builders validate; a ValueError names
         the file for anything damaged or inconsistent."""
-        fields = _read_arrays(path)
+        fields = read_npz(path, _REQUIRED, _OPTIONAL, "a tempjax history file")
         try:
             return _validated(fields)
         except (TypeError, ValueError) as error:
@@ -339,17 +339,19 @@ _HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
                    (2, 0): np.lib.format.read_array_header_2_0}
 
 
-def _read_arrays(path) -> dict:
-    """The arrays of an .npz history, each member's declared size checked against the archive's
-    before anything is allocated; damage of any kind is a ValueError naming the file."""
+def read_npz(path, required, optional=(), what: str = "the expected .npz file") -> dict:
+    """The arrays of an .npz file holding the `required` and some of the `optional` names only,
+    each member's declared size checked against the archive's before anything is allocated and
+    nothing pickled loaded; damage of any kind is a ValueError naming the file (so that a cache
+    can recompute the entry)."""
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
             members = {info.filename: info for info in archive.infolist()}
             for name in members:
-                if not name.endswith(".npy") or name[:-4] not in _REQUIRED + _OPTIONAL:
+                if not name.endswith(".npy") or name[:-4] not in (*required, *optional):
                     raise ValueError(f"unexpected member {name!r}")
-            missing = [key for key in _REQUIRED if key + ".npy" not in members]
+            missing = [key for key in required if key + ".npy" not in members]
             if missing:
                 raise ValueError(f"missing {missing}")
             fields = {}
@@ -370,10 +372,10 @@ def _read_arrays(path) -> dict:
     except FileNotFoundError:
         raise ValueError(f"{path}: file not found") from None
     except IsADirectoryError:
-        raise ValueError(f"{path}: is a folder, not a tempjax history file") from None
+        raise ValueError(f"{path}: is a folder, not {what}") from None
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error,
             MemoryError, NotImplementedError, RuntimeError) as error:
-        raise ValueError(f"{path}: not a tempjax history file ({error})") from None
+        raise ValueError(f"{path}: not {what} ({error})") from None
     return fields
 
 

@@ -540,3 +540,27 @@ def test_fuzz_read_local_map(tmp_path, lines, header):
         assert len(local_map.keypoints) == len(local_map.descriptors) and local_map.distance == 1.5
         write_local_map(tmp_path / "again_1.5.yaml", ImageFeatures(
             np.c_[local_map.keypoints], local_map.descriptors))
+
+
+# -- helpers for caches: a damaged or inconsistent entry is recognised, never a raw error ----------
+
+def test_read_npz_names_a_damaged_file_and_feature_arrays_problem_names_the_inconsistency(tmp_path):
+    from tempjax.history import read_npz
+    path = tmp_path / "entry.npz"
+    np.savez(path, keypoints=np.zeros((3, 7)), descriptors=np.zeros((3, 32), np.uint8))
+    arrays = read_npz(path, ("keypoints", "descriptors"), what="a feature cache entry")
+    assert _checks.feature_arrays_problem(arrays["keypoints"], arrays["descriptors"]) is None
+    path.write_bytes(path.read_bytes()[:1000 // 4])
+    refused_naming(path, lambda: read_npz(path, ("keypoints",), what="a feature cache entry"),
+                   match="not a feature cache entry")
+    problems = {
+        "2 keypoints but 3 descriptors": (np.zeros((2, 7)), np.zeros((3, 32), np.uint8)),
+        "not all finite": (np.full((3, 7), np.nan), np.zeros((3, 32), np.uint8)),
+        "descriptors are int64": (np.zeros((3, 7)), np.zeros((3, 32), np.int64)),
+        "keypoints are int64": (np.zeros((3, 7), np.int64), np.zeros((3, 32), np.uint8)),
+    }
+    for expected, (keypoints, descriptors) in problems.items():
+        assert expected in _checks.feature_arrays_problem(keypoints, descriptors)
+    assert "columns, not 7" in _checks.feature_arrays_problem(np.zeros((3, 6)),
+                                                              np.zeros((3, 32), np.uint8),
+                                                              keypoint_width=7)
