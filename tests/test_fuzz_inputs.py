@@ -564,3 +564,10 @@ def test_read_npz_names_a_damaged_file_and_feature_arrays_problem_names_the_inco
     assert "columns, not 7" in _checks.feature_arrays_problem(np.zeros((3, 6)),
                                                               np.zeros((3, 32), np.uint8),
                                                               keypoint_width=7)
+
+
+def test_a_history_file_of_equal_times_warns_naming_the_file(tmp_path):
+    path = tmp_path / "zero.txt"
+    path.write_text("a 1 2 3 4 5 0 0 1 0 -1\nb 1 2 3 4 5 0 0 1 0 1\n")
+    with pytest.warns(TimeScaleWarning, match=f"{re.escape(str(path))}: every valid time"):
+        read_history(path)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import codecs
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -46,8 +47,13 @@ def read_history(path) -> History:
         time_array[row, : len(feature_times)] = feature_times
         state_array[row, : len(feature_states)] = feature_states
         mask[row, : len(feature_times)] = True
-    return History.from_events(time_array, state_array, mask, keypoints=np.array(keypoints),
-                               ids=np.array(ids))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        history = History.from_events(time_array, state_array, mask,
+                                      keypoints=np.array(keypoints), ids=np.array(ids))
+    for warning in caught:  # said of the file
+        warnings.warn(f"{path}: {warning.message}", warning.category, stacklevel=2)
+    return history
 
 
 def _decoded(path, number: int, raw: bytes) -> str:
