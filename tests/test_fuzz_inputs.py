@@ -571,3 +571,16 @@ def test_a_history_file_of_equal_times_warns_naming_the_file(tmp_path):
     path.write_text("a 1 2 3 4 5 0 0 1 0 -1\nb 1 2 3 4 5 0 0 1 0 1\n")
     with pytest.warns(TimeScaleWarning, match=f"{re.escape(str(path))}: every valid time"):
         read_history(path)
+
+
+def test_code_folders_in_the_cache_must_be_private(tmp_path, monkeypatch):
+    from tempjax._cache import check_private
+    monkeypatch.setenv("TEMPJAX_CACHE", str(tmp_path / "cache"))
+    entry = tmp_path / "cache" / "ros_messages" / "entry"
+    entry.mkdir(parents=True)
+    for folder in (tmp_path / "cache", entry.parent, entry):
+        folder.chmod(0o700)
+    assert check_private(entry) == entry
+    entry.parent.chmod(0o777)
+    with pytest.raises(ValueError, match="ros_messages can be written by other users"):
+        check_private(entry)
