@@ -159,19 +159,19 @@ def verdict(result: GridResult, summary: Summary) -> str:
     rows = summary.rows
     alpha, cases, tested = summary.tests.alpha, len(result.sessions), len(rows) - 1
     lines = []
-    for name, key in (("a lower heading deviation", "deviation"), ("a higher r_c/a", "r_ca")):
+    for name, key in (("lower heading deviation", "deviation"), ("higher r_c/a", "r_ca")):
         winners = [i for i in range(1, len(rows)) if rows[i][f"{key}_vs_baseline"] == "better"]
         losers = [i for i in range(1, len(rows)) if rows[i][f"{key}_vs_baseline"] == "worse"]
         setup = (f"(paired t-test on {cases} paired cases, Holm-corrected for {tested} "
                  f"configurations, p < {alpha:g})")
         if winners:
             best = min(winners, key=lambda i: rows[i][f"p_{key}_holm"])
-            text = (f"{len(winners)} configuration(s) have significantly {name} than the baseline "
+            text = (f"{len(winners)} configuration(s) have a significantly {name} than the baseline "
                     f"{setup}: " + ", ".join(result.labels[i] for i in winners)
                     + f"; the strongest evidence: {result.labels[best]} (Holm p = "
                     f"{rows[best][f'p_{key}_holm']:.3g}).")
         else:
-            text = f"No configuration has significantly {name} than the baseline {setup}."
+            text = f"No configuration has a significantly {name} than the baseline {setup}."
         lines.append(f"- {text} {len(losers)} configuration(s) are significantly worse.")
     uncorrected = [i for i in range(1, len(rows)) if rows[i]["vs_baseline"] == "better"]
     lines.append(f"- Without the correction (the thesis' test, used by the domination table): "
