@@ -54,7 +54,7 @@ def write_report(folder, result: GridResult, summary: Summary, description: dict
     bars_path = folder / "r_ca.png"
     plot.bars([summary.rows[i]["r_ca"] for i in shown], [result.labels[i] for i in shown],
               "r_c/a (correct / all matches)", baseline=shown.index(0),
-              title=f"Share of correct matches: the baseline and the {len(best)} configurations "
+              title=f"Share of correct matches: the baseline and\nthe {len(best)} configurations "
                     "of lowest mean deviation", horizontal=True).savefig(bars_path)
     return written + [cdf_path, bars_path]
 
