@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..datasets.grief import DAY, load_grief
 from ..evaluation import grid, protocols, report, seasonal
-from ..vision import DETECTORS, FeatureCache, FeatureSettings
+from ..vision import DESCRIPTORS, DETECTORS, FeatureCache, FeatureSettings
 
 
 def register(commands) -> None:
@@ -26,7 +26,15 @@ def register(commands) -> None:
                         help="folder to write the report to (created; an earlier report there is "
                              "replaced)")
     parser.add_argument("--detector", choices=DETECTORS, default="orb",
-                        help="feature detector and descriptor (default: orb)")
+                        help="feature detector (default: orb)")
+    parser.add_argument("--descriptor", choices=DESCRIPTORS, default=None,
+                        help="feature descriptor (default: the detector's own; BRIEF for fast "
+                             "and gftt)")
+    parser.add_argument("--upright", action="store_true",
+                        help="fix keypoint angles at 0 before describing (upright features)")
+    parser.add_argument("--pairs", default=None, metavar="PAIRS.npz",
+                        help="comparison table of the brief/grief descriptors (default: the "
+                             "shipped table)")
     parser.add_argument("--features", type=int, default=2000, metavar="N",
                         help="features per image, at most (default: 2000)")
     parser.add_argument("--upper", type=float, default=None, metavar="FRACTION",
@@ -83,7 +91,8 @@ def run(args) -> int:
     out = Path(args.out)
     report.check_out(out)  # before the work, not after it
     dataset = load_grief(args.dataset, spacing=args.spacing * DAY)
-    settings = FeatureSettings(args.detector, args.features, args.upper).checked()
+    settings = FeatureSettings(args.detector, args.features, args.upper, args.descriptor,
+                               args.upright, args.pairs).checked()
     cache = False if args.no_cache else FeatureCache(args.cache)
     specs = seasonal.default_models(dataset)
     experiment = seasonal.seasonal_evaluation(

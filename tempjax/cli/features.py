@@ -49,10 +49,10 @@ def register(commands) -> None:
         "evolve", help="evolve the comparisons of a GRIEF descriptor",
         description="GRIEF's evolution: start from BRIEF's random comparisons (or --start), and "
                     "in every generation replace the --replace comparisons that contribute least "
-                    "to correct matches with random ones, keeping the change where the training "
-                    "error (cases with the heading more than 35 px off) falls, or stays and the "
-                    "comparisons' mean rating rises. Writes the table (.npz) and a fitness plot "
-                    "beside it (.png).")
+                    "to correct matches with random ones, keeping the change where the comparisons' "
+                    "mean rating (GRIEF's fitness) rises; the training error (cases with the "
+                    "heading more than 35 px off) is reported. Writes the table (.npz) and a fitness "
+                    "plot beside it (.png).")
     add_dataset_arguments(evolve)
     evolve.add_argument("--generations", type=int, required=True, metavar="N",
                         help="number of generations")

@@ -65,7 +65,7 @@ class Experiment(NamedTuple):
             "data set": str(self.dataset.root),
             "places x sessions": f"{self.dataset.num_places} x {self.dataset.num_sessions}",
             **sessions,
-            "features": (f"{self.settings.detector.upper()}, at most {self.settings.num_features} "
+            "features": (f"{self.settings.label}, at most {self.settings.num_features} "
                          f"per image (map features per place: {int(sizes.min())}-"
                          f"{int(sizes.max())})"
                          + ("" if self.settings.upper is None

@@ -1,10 +1,11 @@
 """BRIEF-like binary descriptors in JAX: a table of pixel-pair comparisons per keypoint, packed.
 
 Each image is smoothed once (a kernel_size x kernel_size box sum, exact in integers, as OpenCV's
-BRIEF smooths with an integral image); for every keypoint (rounded to the pixel, floor(x + 0.5)) and every
-comparison (x1, y1, x2, y2) of the table, bit b is sum(keypoint + (x1, y1)) < sum(keypoint + (x2,
-y2)). Bits are packed 8 to a byte, the first bit of a byte its most significant (np.packbits'
-order), so that descriptors [K, B / 8] uint8 match with OpenCV's Hamming norm.
+BRIEF smooths with an integral image); for every keypoint (rounded to the pixel, floor(x + 0.5))
+and every comparison (x1, y1, x2, y2) of the table, bit b is sum(keypoint + (x1, y1)) <
+sum(keypoint + (x2, y2)). Bits are packed 8 to a byte, the first bit of a byte its most
+significant (np.packbits' order), so that descriptors [K, B / 8] uint8 match with OpenCV's
+Hamming norm.
 
 Keypoints closer than `table.border` (patch_size // 2 + kernel_size // 2) px to an edge have no
 descriptor: `inside` marks them, their bytes are 0, and the image front end drops them, as

@@ -6,8 +6,9 @@ the current table, matches every training case (`tempjax.features.benchmark.orde
 votes its heading. Every comparison (bit) is rated over all matches: +1 where it agrees on a
 correct match (|dx - true dx| < tolerance) or differs on an incorrect one, -1 otherwise. The
 `replace` worst-rated comparisons are replaced by random new ones (BRIEF's sampling), and the
-candidate table is kept where it has fewer training errors (heading more than 35 px off), or as
-many and a higher mean rating (GRIEF's population fitness).
+candidate table is kept where its mean rating (GRIEF's population fitness) is higher. The
+training error (cases with the heading more than 35 px off) is reported beside it: as a
+criterion it moves in steps of single cases and stalls the search.
 """
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ class Fitness(NamedTuple):
         return 100.0 * self.errors / self.cases
 
     def better_than(self, other: "Fitness") -> bool:
-        return (self.errors, -self.rating) < (other.errors, -other.rating)
+        """A higher rating (fewer errors where the ratings tie)."""
+        return (self.rating, -self.errors) > (other.rating, -other.errors)
 
 
 class Evolution(NamedTuple):
@@ -100,8 +102,8 @@ def fitness(training: TrainingSet, table: PairTable, ratio: float = 0.8, max_dy:
         if not len(rows):
             continue
         views = view_index[case, rows]
-        differ = np.unpackbits(features[p, a].descriptors[rows] ^ features[p, b].descriptors[views],
-                               axis=1).astype(np.int64)
+        pair_bits = features[p, a].descriptors[rows] ^ features[p, b].descriptors[views]
+        differ = np.unpackbits(pair_bits, axis=1).astype(np.int64)
         correct = np.abs(dx[case, rows] - cases.expected[case]) < tolerance
         # +1 for agreeing on a correct match or differing on an incorrect one.
         sign = np.where(correct, 1, -1)[:, None]
