@@ -154,3 +154,12 @@ def test_event_layout_strategies_are_refused(tmp_path, client):
     with pytest.raises(ValueError, match="event-layout route"):
         tj.distributed.fit_predict(route, tj.models.sum(), 20.0, out=tmp_path / "o.zarr",
                                    client=client, strategy=tj.strategies.parse("n_best:2"))
+
+
+def test_cli_starts_a_local_cluster_without_a_scheduler(tmp_path):
+    history, _ = make_route(tmp_path / "s.zarr", features=120, maps=6, block=48)
+    out = tmp_path / "scores.zarr"
+    assert cli(["predict", str(tmp_path / "s.zarr"), "--model", "sum", "--at", str(TIMES[0]),
+                "--out", str(out), "--workers", "1"]) == 0
+    scores, _ = tj.distributed.read_scores(out)
+    np.testing.assert_array_equal(scores[:, 0], in_memory(tj.models.sum(), history)[0][:, 0])

@@ -45,7 +45,7 @@ def fit_predict(route, model: TemporalModel, times, *, out, client=None, strateg
     if states is not None:
         _check_states(job)
     if client is None:
-        workers = os.cpu_count() or 1 if workers is None else _checks.count("workers", workers)
+        workers = (os.cpu_count() or 1) if workers is None else _checks.count("workers", workers)
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
