@@ -290,6 +290,12 @@ Descriptors: !!opencv-matrix
 """
 
 
+def test_a_local_map_file_whose_top_level_is_a_sequence_names_the_file(tmp_path):
+    path = tmp_path / "map_0.yaml"
+    path.write_text("- 1\n- 2\n")
+    refused_naming(path, lambda: read_local_map(path), match="top level is a mapping")
+
+
 @pytest.mark.parametrize("rows, cols, dt", [(100000000, 100000000, "u"), (1, 3, "q"),
                                             (-1, 3, "u"), (1, 1, "u")])
 def test_local_map_matrices_that_do_not_match_their_data_name_the_file(tmp_path, rows, cols, dt):

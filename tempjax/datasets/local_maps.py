@@ -61,6 +61,10 @@ def _open(path) -> tuple[Path, cv2.FileStorage]:
         raise ValueError(f"{path}: not a readable OpenCV FileStorage file ({_reason(error)})") from None
     if not storage.isOpened():
         raise ValueError(f"{path}: not a readable OpenCV FileStorage file")
+    if not storage.root().isMap():  # getNode would raise cv2.error
+        storage.release()
+        raise ValueError(f"{path}: not a map of named entries (an OpenCV FileStorage file whose "
+                         "top level is a mapping)")
     return path, storage
 
 
@@ -78,6 +82,8 @@ def read_local_map(path) -> LocalMap:
         descriptors = _matrix(path, storage, "Descriptors", required=True)
         image = _matrix(path, storage, "Image", required=False)
         ratings = _numbers(path, storage.getNode("Ratings"), "Ratings")
+    except cv2.error as error:
+        raise ValueError(f"{path}: not a readable local map ({_reason(error)})") from None
     finally:
         storage.release()
     if len(descriptors) != len(keypoints):
