@@ -89,9 +89,10 @@ def pair_weights(stats: PerpetuaStats):
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def simulate(stats: PerpetuaStats, families: Families, times):
+def simulate(stats: PerpetuaStats, families: Families, times, record: bool = True):
     """Switching of every pair along times [F, B, S] (B paths of S sub-steps from each feature's
-    latest observation): (belief, mode) [S, F, B, P] of each pair at each sub-step."""
+    latest observation): (belief, mode) [S, F, B, P] of each pair at each sub-step, or only at the
+    last ([F, B, P]) where not `record`."""
     num_persistence = stats.persistence_pi.shape[1]
     pairs = stats.persistence_pi.shape[1] * stats.emergence_pi.shape[1]
     emergence_of = np.arange(pairs) // num_persistence
@@ -105,7 +106,7 @@ def simulate(stats: PerpetuaStats, families: Families, times):
     low, high = stats.delta_low[:, None, None], stats.delta_high[:, None, None]
 
     def step(carry, now):
-        mode, e_since, p_since = carry  # e_since, p_since: NaN while the data filter holds
+        mode, e_since, p_since, _ = carry  # e_since, p_since: NaN while the data filter holds
         e_data = mixture.component_beliefs(stats.emergence, stats.emergence_prior,
                                            families.emergence, now, True)
         p_data = mixture.component_beliefs(stats.persistence, stats.persistence_prior,
@@ -126,13 +127,14 @@ def simulate(stats: PerpetuaStats, families: Families, times):
         p_belief = jnp.where(appeared, p_started, p_belief)
         p_since = jnp.where(appeared, now[..., None], p_since)
         mode = jnp.where(appeared, 1, mode)
-        return (mode, e_since, p_since), (jnp.where(mode == 1, p_belief, e_belief), mode)
+        belief = jnp.where(mode == 1, p_belief, e_belief)
+        return (mode, e_since, p_since, belief), (belief, mode) if record else None
 
     shape = times.shape[:2] + (pairs,)
     never = jnp.full(shape, jnp.nan, jnp.float32)
-    initial = (jnp.broadcast_to(stats.mode[:, None, None], shape), never, never)
-    _, (belief, mode) = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0))
-    return belief, mode
+    initial = (jnp.broadcast_to(stats.mode[:, None, None], shape), never, never, never)
+    (mode, _, _, belief), recorded = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0))
+    return recorded if record else (belief, mode)
 
 
 def query_paths(latest, offsets, num_steps: int, chained: bool):
@@ -156,12 +158,11 @@ def predict_pairs(stats: PerpetuaStats, families: Families, offsets, num_steps: 
                   chained: bool):
     """(belief, mode) [F, Q, P] of every pair at offsets [F, Q], and the pair weights [F, P]."""
     paths, at = query_paths(stats.latest, offsets, num_steps, chained)
+    if not chained:
+        belief, mode = simulate(stats, families, paths, record=False)   # [F, Q, P]
+        return belief, mode, pair_weights(stats)
     belief, mode = simulate(stats, families, paths)
-    if chained:
-        belief, mode = belief[at, :, 0], mode[at, :, 0]                 # [Q, F, P]
-    else:
-        belief, mode = belief[-1], mode[-1]                             # [F, Q, P]
-        belief, mode = jnp.moveaxis(belief, 1, 0), jnp.moveaxis(mode, 1, 0)
+    belief, mode = belief[at, :, 0], mode[at, :, 0]                     # [Q, F, P]
     return jnp.moveaxis(belief, 0, 1), jnp.moveaxis(mode, 0, 1), pair_weights(stats)
 
 
@@ -190,9 +191,9 @@ def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, 
     checkpoints = refine(jnp.stack([latest, time], axis=1), num_steps)       # [F, n + 1]
     paths = refine(jnp.stack([jnp.broadcast_to(latest[:, None], checkpoints.shape), checkpoints],
                              axis=-1), num_steps)                            # [F, n + 1, n + 1]
-    belief, _ = simulate(stats, families, paths)
+    belief, _ = simulate(stats, families, paths, record=False)
     weights = pair_weights(stats)
-    predictions = best(belief[-1], weights)                                  # [F, n + 1]
+    predictions = best(belief, weights)                                      # [F, n + 1]
     eps = stats.eps
 
     def switch(carry, checkpoint):
