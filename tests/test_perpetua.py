@@ -441,3 +441,25 @@ def test_phases_of_a_history():
 def test_bad_parameters_name_the_parameter_and_value(build, message):
     with pytest.raises(ValueError, match=message):
         build()
+
+
+def test_predict_command_writes_perpetua_scores_and_parameters(tmp_path):
+    import contextlib
+    import io
+    import json
+
+    from tempjax.cli import main
+    history = tj.History.from_events(1.7e9 + np.array([[0.0, 600, 1200, 1800]] * 3),
+                                     [[1, 1, 0, 0], [1, 1, 1, 1], [0, 0, 1, 1]])
+    history.save(tmp_path / "history.npz")
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        code = main(["predict", str(tmp_path / "history.npz"), "--model", "perpetua",
+                     "--num-steps", "2", "--at", "1700003600", "--out",
+                     str(tmp_path / "scores.npz")])
+    assert code == 0
+    model = tj.models.perpetua(num_steps=2)
+    expected = np.asarray(model.predict(tj.fit(model, history), 1700003600.0))
+    with np.load(tmp_path / "scores.npz") as written:
+        np.testing.assert_allclose(written["scores"][:, 0], expected, atol=1e-6)
+        params = json.loads(str(written["params"]))
+    assert params["num_steps"] == 2 and params["persistence"][0] == "exponential"

@@ -166,7 +166,7 @@ def read_history_file(path: Path):
 def _write(path: Path, scores, times, labels, ids, model) -> None:
     if path.suffix == ".npz":
         arrays = dict(scores=scores, times=times, model=np.array(model.name),
-                      params=np.array(json.dumps(model.params, default=list)))
+                      params=np.array(json.dumps(model.params, default=_plain)))
         if ids is not None:
             arrays["ids"] = ids
         np.savez(path, **arrays)
@@ -183,3 +183,8 @@ def _write_csv(file, scores, labels, ids) -> None:
     names = ids if ids is not None else [""] * len(scores)
     writer.writerows([index, name, *(f"{value:.6g}" for value in row)]
                      for index, (name, row) in enumerate(zip(names, scores)))
+
+
+def _plain(value):
+    # Parameters that json cannot write as they are (numpy arrays and scalars, 0-d included).
+    return np.asarray(value).tolist()
