@@ -165,7 +165,8 @@ def features_last(name: str, value, what: str = "features"):
     """`value` with at least one dimension (`what` last): a numpy array of numbers where
     concrete (checked as `as_numeric`), else the traced array."""
     if is_concrete(value):
-        array = as_numeric(name, value)
+        # The kernels take floats as float32 and integers as int32: beyond, they would tie or wrap.
+        array = as_float32_values(name, value, int32=True)
     else:
         array = value
     if array.ndim == 0:
@@ -184,6 +185,9 @@ def check_not_nan(name: str, array: np.ndarray, hint: str = "") -> None:
         raise ValueError(f"{name}[{index}] is NaN{hint}")
 
 
+MAX_GROUPS = 1 << 24
+
+
 def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
               traced_count: int | None = None):
     """(groups, count): the local map of every entry of values of `shape` (features last), as
@@ -196,6 +200,9 @@ def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
     num_groups is required."""
     if num_groups is not None:
         num_groups = count("num_groups", num_groups)
+        if num_groups > MAX_GROUPS:
+            raise ValueError(f"num_groups = {num_groups} is outside the supported range "
+                             f"[0, {MAX_GROUPS}] (arrays of one entry per map are allocated)")
     if groups is None:
         if num_groups not in (None, 1):
             raise ValueError(f"num_groups must be None or 1 without groups, got {num_groups}")
@@ -224,14 +231,18 @@ _FLOAT32_INTEGERS = 1 << 24  # every integer up to it is a float32 exactly
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-def as_float32_values(name: str, value) -> np.ndarray:
+def as_float32_values(name: str, value, int32: bool = False) -> np.ndarray:
     """Numbers (scores, times) that float32 holds, as a numpy array of the given dtype: integers
-    beyond +-2**24 (which float32 would round, and int32 wrap) and finite floats beyond
-    float32's +-3.4e38 (which would become infinite and tie) are refused, naming the entry."""
+    beyond +-2**24 (which float32 would round), or with `int32` (for kernels that keep integers
+    as int32) beyond int32's range (which would wrap), and finite floats beyond float32's
+    +-3.4e38 (which would become infinite and tie) are refused, naming the entry."""
     array = as_numeric(name, value)
     if array.dtype == np.bool_ or array.size == 0:
         return array
-    if np.issubdtype(array.dtype, np.integer):
+    if np.issubdtype(array.dtype, np.integer) and int32:
+        bad = (array > np.iinfo(np.int32).max) | (array < np.iinfo(np.int32).min)
+        limit = "[-2**31, 2**31 - 1], the integers int32 holds"
+    elif np.issubdtype(array.dtype, np.integer):
         bad = (array > _FLOAT32_INTEGERS) | (array < -_FLOAT32_INTEGERS)
         limit = "+-2**24, the integers float32 holds exactly"
     else:

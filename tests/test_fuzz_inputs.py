@@ -26,8 +26,9 @@ from tempjax.io.bearnav import read_history, write_history
 from tempjax.models import fremen, sliding_average, time_histogram
 from tempjax.vision import ImageFeatures
 
-# Bounded: every fuzzing test stops after a few dozen examples (a few seconds in all).
-FUZZ = settings(max_examples=25, deadline=None, database=None,
+# Bounded and reproducible: every fuzzing test runs the same few dozen examples (a few seconds in
+# all; raise max_examples locally to search further).
+FUZZ = settings(max_examples=25, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
                                        HealthCheck.too_slow])
 
@@ -170,7 +171,7 @@ def test_an_origin_too_far_for_float32_offsets_is_refused_and_a_near_one_is_exac
     np.testing.assert_array_equal(history.times, times)
 
 
-@settings(max_examples=40, deadline=None, database=None)
+@settings(max_examples=40, deadline=None, database=None, derandomize=True)
 @given(st.lists(st.integers(-(2**63), 2**63 - 1), min_size=1, max_size=6),
        st.integers(-(2**62), 2**62) | st.none())
 def test_integer_times_are_exact_or_refused(values, origin):
@@ -202,8 +203,18 @@ def test_scores_float32_cannot_hold_are_refused_naming_the_value():
     assert np.isinf(_checks.as_float32_values("scores", np.array([np.inf]))).all()
 
 
-@pytest.mark.parametrize("tolerance", [None])
-def test_prediction_times_far_from_the_reference_are_refused_with_the_range(tolerance):
+def test_strategies_refuse_scores_and_map_counts_float32_and_memory_cannot_hold():
+    with pytest.raises(ValueError, match=r"scores\[0\] = 3000000000 is beyond \[-2\*\*31"):
+        tj.strategies.n_best(np.array([3_000_000_000, 1, 2]), 1)
+    with pytest.raises(ValueError, match=r"scores\[0\] = 1e\+39 is beyond"):
+        tj.strategies.n_best(np.array([1e39, 1e40, 2.0]), 1)
+    with pytest.raises(ValueError, match=r"num_groups = 1000000000 is outside the supported range"):
+        tj.strategies.n_best(np.array([3.0, 1.0, 2.0]), 1, groups=[0, 0, 1], num_groups=10**9)
+    assert tj.strategies.n_best(np.array([2**31 - 1, 2**31 - 2, 2]), 1).tolist() == [True, False,
+                                                                                      False]
+
+
+def test_prediction_times_far_from_the_reference_are_refused_with_the_range():
     model = fremen(order=1)
     state = tj.fit(model, small_history())
     with pytest.raises(ValueError, match=r"times\[0\] = 1000000000000.0 s is more than 2\*\*31 s "
@@ -382,7 +393,9 @@ def test_a_library_planted_in_the_cache_folder_is_never_loaded(tmp_path):
     for name in names[1:]:
         shutil.copy(native / names[0], native / name)
     os.chmod(native, 0o777)
-    result = _fresh(_SELECT, TEMPJAX_CACHE=str(cache), XDG_CACHE_HOME=str(cache))
+    # Loading the kernels is where a library would be loaded; the selection then runs on them.
+    code = "from tempjax import _native\nprint('available', _native.available())\n"
+    result = _fresh(code, TEMPJAX_CACHE=str(cache), XDG_CACHE_HOME=str(cache))
     assert result.returncode == 0, result.stderr
     assert not marker.exists()
 
