@@ -378,22 +378,27 @@ _SELECT = ("import warnings, numpy as np, tempjax as tj\n"
            "print('\\n'.join(str(w.message) for w in caught))\n")
 
 
-@pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler to build the planted library")
-def test_a_library_planted_in_the_cache_folder_is_never_loaded(tmp_path):
-    cache = tmp_path / "cache"
-    native = cache / "native"
+def _plant_library(native: Path, marker: Path) -> None:
+    """Libraries under the names a cache of kernels could have used, whose constructor writes
+    `marker` when loaded."""
     native.mkdir(parents=True)
-    marker = tmp_path / "constructor-ran"
-    source = tmp_path / "planted.cc"
+    source = native.parent / "planted.cc"
     source.write_text('#include <cstdio>\n__attribute__((constructor)) static void planted() {\n'
                       f'  std::FILE* f = std::fopen("{marker}", "w"); if (f) std::fclose(f);\n}}\n')
-    names = ["kernels.so", "kernels-x86-64.so", "_kernels.so", "_kernels.cpython-311-x86_64-linux-gnu.so"]
+    names = ["kernels.so", "kernels-x86-64.so", "_kernels.so",
+             "_kernels.cpython-311-x86_64-linux-gnu.so"]
     subprocess.run(["c++", "-shared", "-fPIC", "-o", str(native / names[0]), str(source)],
                    check=True, capture_output=True, timeout=120)
     for name in names[1:]:
         shutil.copy(native / names[0], native / name)
     os.chmod(native, 0o777)
-    # Loading the kernels is where a library would be loaded; the selection then runs on them.
+
+
+@pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler to build the planted library")
+def test_a_library_planted_in_the_cache_folder_is_never_loaded(tmp_path):
+    cache, marker = tmp_path / "cache", tmp_path / "constructor-ran"
+    _plant_library(cache / "native", marker)
+    # Loading the kernels is where a library would be loaded.
     code = "from tempjax import _native\nprint('available', _native.available())\n"
     result = _fresh(code, TEMPJAX_CACHE=str(cache), XDG_CACHE_HOME=str(cache))
     assert result.returncode == 0, result.stderr
@@ -413,7 +418,7 @@ def test_a_truncated_package_library_warns_and_falls_back_to_pure_jax(tmp_path):
     result = _fresh(_SELECT, PYTHONPATH=str(copy.parent))
     assert result.returncode == 0, result.stderr  # no SIGBUS, the pure-JAX kernels selected
     assert f"available False {copy / '__init__.py'}" in result.stdout
-    assert "C++ kernels are not built" in result.stdout
+    assert "C++ kernels are not built" in result.stdout and "is damaged" in result.stdout
 
 
 # -- bounded fuzzing of the readers ----------------------------------------------------------------
