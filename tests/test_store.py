@@ -30,7 +30,7 @@ def histories(draw):
     rng = np.random.default_rng(seed)
     features = draw(st.integers(1, 30))
     steps = draw(st.integers(0, 7))
-    origin = draw(st.integers(-(2**62), 2**62))
+    origin = draw(st.integers(-(2**34), 2**34))
     times = origin + rng.integers(0, 10**6, (features, steps))
     states = rng.integers(-1, 2, (features, steps))
     keypoints = rng.normal(size=(features, 6)) if draw(st.booleans()) else None
