@@ -25,7 +25,7 @@ results, spread = {}, {}
 for layout, data in (("maps", history), ("events", as_events(history))):
     for name, model in (("sliding_average", tj.models.sliding_average(43200.0)),
                         ("weighted_sum", tj.models.weighted_sum(2.0)),
-                        ("fremen", tj.models.fremen(order=2))):
+                        ("persistence", tj.models.persistence())):
         state = tj.fit(model, data)
         scores = model.predict(state, times)
         spread[f"{layout} {name}"] = len(jax.tree_util.tree_leaves(state.stats)[0].devices())

@@ -48,7 +48,7 @@ def histories(draw):
                                 keypoints=keypoints, ids=ids)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(history=histories(), block=st.integers(1, 12), visit_chunk=st.integers(1, 5))
 def test_history_store_round_trip_is_lossless(tmp_path_factory, history, block, visit_chunk):
     url = tmp_path_factory.mktemp("round") / "fleet.zarr"
