@@ -168,12 +168,12 @@ def make_model(name: str, params: dict, kernel: Kernel,
 
     def check_state(state) -> None:
         _check_state(state)
-        if not stats_types:  # the type of this model's statistics, traced once
+        if not stats_types:  # the kind of this model's statistics, traced once
             # For the state's own number of features: per-feature parameters fix it.
             features = state.num_features
-            stats_types.append(type(jax.eval_shape(
+            stats_types.append(_stats_kind(jax.eval_shape(
                 lambda: kernel.init(bucket(features), **initial(features)[1]))))
-        if type(state.stats) is not stats_types[0]:
+        if _stats_kind(state.stats) is not stats_types[0]:
             raise TypeError(f"state holds {type(state.stats).__name__} statistics, not those of "
                             f"a {name} model: pass a state made by this model's init/update")
 
@@ -282,6 +282,12 @@ def _on_cpu(array: jax.Array) -> bool:
 
 def _pad_queries(offsets: np.ndarray) -> np.ndarray:
     return np.pad(offsets, (0, bucket(len(offsets), minimum=1) - len(offsets)))
+
+
+def _stats_kind(stats):
+    """The container type of a model's statistics (None for one bare array)."""
+    leaf = jax.tree_util.treedef_is_leaf(jax.tree_util.tree_structure(stats))
+    return None if leaf else type(stats)
 
 
 def _check_history(history) -> None:
