@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
@@ -29,7 +30,7 @@ from ._cache import default_cache_folder
 from ._progress import progress
 from .features import pairs as _pairs
 from .features.brief import describe as _describe_binary
-from .history import KEYPOINT_FIELDS
+from .history import KEYPOINT_FIELDS, read_npz
 
 DETECTORS = ("orb", "sift", "fast", "gftt")
 DESCRIPTORS = ("orb", "sift", "root-sift", "brief", "grief")
@@ -347,7 +348,7 @@ class FeatureCache:
         settings = settings.checked()
         image = read_image(image) if isinstance(image, (str, Path)) else grey(image)
         path = self.path(image, settings)
-        cached = _read_cached(path)
+        cached = _read_cached(path, np.uint8 if settings.binary else np.float32)
         if cached is not None:
             return cached
         features = _detect(image, settings)
@@ -355,13 +356,22 @@ class FeatureCache:
         return features
 
 
-def _read_cached(path: Path) -> ImageFeatures | None:
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return ImageFeatures(data["keypoints"], data["descriptors"])
-    except (OSError, ValueError, KeyError):
-        # Absent or damaged (a cache is never the only copy of anything): compute it again.
+def _read_cached(path: Path, descriptor_dtype) -> ImageFeatures | None:
+    """The cached features at `path`, or None where there are none or they are damaged (a cache is
+    never the only copy of anything: the caller computes them again and replaces the entry)."""
+    if not path.exists():
         return None
+    try:
+        data = read_npz(path, ("keypoints", "descriptors"), what="a feature cache entry")
+        problem = _checks.feature_arrays_problem(data["keypoints"], data["descriptors"],
+                                                 (descriptor_dtype,), len(KEYPOINT_FIELDS))
+        if problem is None:
+            return ImageFeatures(data["keypoints"], data["descriptors"])
+    except (OSError, ValueError) as error:
+        problem = str(error)
+    warnings.warn(f"feature cache entry {path} is damaged ({problem}); computing it again",
+                  RuntimeWarning, stacklevel=3)
+    return None
 
 
 def _write_cached(path: Path, features: ImageFeatures) -> None:

@@ -249,6 +249,10 @@ def test_messages_have_stroll_bearnav_md5sums(ros, tmp_path):
     assert not messages._intact(entry)
     messages._generate(entry)
     assert messages._intact(entry)
+    # No code is imported from an entry that other users can write.
+    entry.chmod(0o777)
+    with pytest.raises(ValueError, match="can be written by other users"):
+        messages._import(entry)
 
 
 def test_navigator_heading_matches_the_offline_pipeline(ros, route, tmp_path):

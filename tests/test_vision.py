@@ -1,3 +1,5 @@
+import warnings
+
 import cv2
 import numpy as np
 import pytest
@@ -128,16 +130,49 @@ def test_cache_computes_each_image_once(tmp_path, monkeypatch):
         cache.features(image[:, :-1], settings)  # other pixels
 
 
-def test_damaged_cache_entry_is_recomputed(tmp_path):
+def _inconsistent(first, **fields):
+    def write(entry):
+        arrays = {"keypoints": first.keypoints, "descriptors": first.descriptors, **fields}
+        with open(entry, "wb") as file:
+            np.savez(file, **arrays)
+    return write
+
+
+def _damages(first):
+    nan_keypoints = first.keypoints.copy()
+    nan_keypoints[3, 0] = np.nan
+    return {
+        "not an npz": lambda entry: entry.write_bytes(b"not an npz file"),
+        "empty": lambda entry: entry.write_bytes(b""),
+        "truncated": lambda entry: entry.write_bytes(entry.read_bytes()[:1000]),
+        "flipped byte": lambda entry: entry.write_bytes(
+            (lambda data: data[:600] + bytes([data[600] ^ 0x40]) + data[601:])(entry.read_bytes())),
+        "lengths differ": _inconsistent(first, descriptors=first.descriptors[:-1]),
+        "NaN keypoints": _inconsistent(first, keypoints=nan_keypoints),
+        "descriptor dtype": _inconsistent(first, descriptors=first.descriptors.astype(np.float64)),
+        "keypoint width": _inconsistent(first, keypoints=first.keypoints[:, :4]),
+    }
+
+
+@pytest.mark.parametrize("damage", ["not an npz", "empty", "truncated", "flipped byte",
+                                    "lengths differ", "NaN keypoints", "descriptor dtype",
+                                    "keypoint width"])
+def test_damaged_cache_entry_is_recomputed_with_a_warning(tmp_path, damage):
     image = texture(11)
     cache = FeatureCache(tmp_path)
     settings = FeatureSettings(num_features=80)
     first = cache.features(image, settings)
     entry = cache.path(image, settings)
-    entry.write_bytes(b"not an npz file")
-    again = cache.features(image, settings)
+    _damages(first)[damage](entry)
+    with pytest.warns(RuntimeWarning, match=f"{entry.name}.*damaged"):
+        again = cache.features(image, settings)
+    np.testing.assert_array_equal(again.keypoints, first.keypoints)
     np.testing.assert_array_equal(again.descriptors, first.descriptors)
-    assert np.load(entry)["descriptors"].shape == first.descriptors.shape
+    with np.load(entry) as replaced:  # the entry was replaced by a whole one
+        np.testing.assert_array_equal(replaced["descriptors"], first.descriptors)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cache.features(image, settings)  # read back without a warning
 
 
 def test_detect_all_keeps_order_and_uses_the_cache(tmp_path):

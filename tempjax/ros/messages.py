@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .._cache import default_cache_folder
+from .._cache import check_private, default_cache_folder
 from . import environment
 
 PACKAGE = "stroll_bearnav"
@@ -93,6 +93,8 @@ def _generate(entry: Path) -> None:
 
 
 def _import(entry: Path):
+    # The entry is Python code run in this process: only from a folder no one else can write.
+    check_private(entry)
     path = str(entry)
     if path not in sys.path:
         sys.path.insert(0, path)
