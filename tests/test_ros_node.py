@@ -375,6 +375,8 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
                                  f"data: {float(PLACE)}"], env=ros["env"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
+            _wait(lambda: _registered_at_master(ros, "/map_preprocessor", "/distance"), 30,
+                  "the node's registration with the restarted master\n" + node.output())
             moved = local_maps.wait(1, 40, "the map of the late publisher's distance\n"
                                     + node.output())
         finally:
@@ -385,6 +387,17 @@ def test_preprocessor_selects_learns_restarts_and_survives_a_master_restart(ros,
     finally:
         local_maps.close()
         assert node.stop() == 0, node.output()
+
+
+def _registered_at_master(ros, node: str, topic: str) -> bool:
+    """Whether the master lists `node` among the subscribers of `topic`."""
+    import rosgraph
+    try:
+        master = rosgraph.Master("/probe", master_uri=ros["env"]["ROS_MASTER_URI"])
+        _, subscribers, _ = master.getSystemState()
+    except Exception:
+        return False
+    return any(name == topic and node in nodes for name, nodes in subscribers)
 
 
 def _with_observations(history, route, selected, labels, stamp):

@@ -288,7 +288,7 @@ class MasterWatch:
         thread.start()
 
     def run(self) -> None:
-        reachable, seen = True, False
+        reachable, missing = True, 0
         while not self.rospy.is_shutdown():
             wallclock.sleep(self.period)
             try:
@@ -300,10 +300,14 @@ class MasterWatch:
                 reachable = False
                 continue
             registered = self._registered(publishers, subscribers)
-            # Until rospy's own registration has shown up, a missing topic is only late.
-            if seen and (not reachable or not registered):
+            missing = 0 if registered else missing + 1
+            # A master seen again after an outage may be a new one that knows nothing of the
+            # node, whether or not a poll saw rospy's registration before the outage (the
+            # master may have gone first). Without an outage, a topic missing at one poll may
+            # be one rospy is registering at that moment; missing at two, the master restarted
+            # between polls.
+            if not registered and (not reachable or missing >= 2):
                 self.register()
-            seen = seen or registered
             reachable = True
 
     def _registered(self, publishers, subscribers) -> bool:
