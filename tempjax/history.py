@@ -292,16 +292,8 @@ class History:
     def append_visit(self, times, states, visited=None) -> "History":
         """One more step: a traversal (map layout: `times` [M], `visited` [M]) or one observation per
         feature (event layout: `times` [F], `visited` [F]); `states` [F]. Absolute seconds."""
-        rows = len(self._mask)
-        times = _checks.as_numeric("times", times, ndim=1)
-        _checks.check_same("len(times)", len(times), "rows of this history", rows)
-        visited = (np.ones(rows, bool) if visited is None
-                   else _checks.as_mask("visited", visited, (rows,)))
-        _checks.check_finite("times", times, where=visited)
-        states = _checks.as_numeric("states", states, ndim=1)
-        _checks.check_same("len(states)", len(states), "num_features", self.num_features)
-        states = _checks.as_states("states", states)
-        offsets = checked_offsets("times", times, self._origin, visited)
+        states, offsets, visited = checked_visit(times, states, visited, len(self._mask),
+                                                 self.num_features, self._origin)
         return self._replace(
             states=np.concatenate([self._states, states[:, None]], axis=1),
             offsets=np.concatenate([self._offsets, offsets[:, None]], axis=1),
@@ -337,6 +329,21 @@ _REQUIRED = ("format_version", "origin", "states", "offsets", "mask")
 _OPTIONAL = ("feature_map", "keypoints", "ids")
 _HEADER_READERS = {(1, 0): np.lib.format.read_array_header_1_0,
                    (2, 0): np.lib.format.read_array_header_2_0}
+
+
+def checked_visit(times, states, visited, rows: int, num_features: int, origin: int):
+    """One visit as `History.append_visit` takes it, checked: `times` [rows] absolute seconds,
+    `states` [num_features], `visited` [rows] or None (all). Returns (states [F], offsets [rows]
+    float32 seconds since `origin`, visited [rows] bool)."""
+    times = _checks.as_numeric("times", times, ndim=1)
+    _checks.check_same("len(times)", len(times), "rows of the history", rows)
+    visited = (np.ones(rows, bool) if visited is None
+               else _checks.as_mask("visited", visited, (rows,)))
+    _checks.check_finite("times", times, where=visited)
+    states = _checks.as_numeric("states", states, ndim=1)
+    _checks.check_same("len(states)", len(states), "num_features", num_features)
+    states = _checks.as_states("states", states)
+    return states, checked_offsets("times", times, origin, visited), visited
 
 
 def read_npz(path, required, optional=(), what: str = "the expected .npz file") -> dict:

@@ -17,8 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import _checks
-from .._time import to_offsets
-from ..history import KEYPOINT_FIELDS, History
+from ..history import KEYPOINT_FIELDS, History, checked_visit
 from . import layout as _layout
 
 FORMAT_VERSION = 1
@@ -230,15 +229,8 @@ class Route:
         `visited` [M]) or one observation per feature (event layout: [F]); `states` [F] in the
         route's feature order. Absolute seconds. Committed only once every chunk is written."""
         rows = self.num_maps if self.layout == "maps" else self.num_features
-        times = _checks.as_numeric("times", times, ndim=1)
-        _checks.check_same("len(times)", len(times), "rows of this route", rows)
-        visited = (np.ones(rows, bool) if visited is None
-                   else _checks.as_mask("visited", visited, (rows,)))
-        _checks.check_finite("times", times, where=visited)
-        states = _checks.as_numeric("states", states, ndim=1)
-        _checks.check_same("len(states)", len(states), "num_features", self.num_features)
-        states = _checks.as_states("states", states)
-        offsets = to_offsets(np.where(visited, times, 0), self.origin)
+        states, offsets, visited = checked_visit(times, states, visited, rows, self.num_features,
+                                                 self.origin)
         step = self.num_steps
         group = self._group
         feature_visited = visited if self.layout == "events" else visited[self._feature_map()]
