@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from .. import _checks
-from ..history import Observations
 from .base import Kernel, TemporalModel, make_model
+from .histogram import _bin_counts
 from .registry import ModelSpec, Option, integer, number, register
 
 __all__ = ["adaptive_histogram"]
@@ -57,21 +57,7 @@ def adaptive_histogram(period: float = 604800.0, depth: int = 8, min_observation
     bins = 1 << depth
     bin_width = period / bins
 
-    def bin_of(offsets):
-        # fmod is exact in floating point, so the bin of an integer-second offset is exact.
-        return jnp.clip(jnp.floor(jnp.mod(offsets, period) / bin_width).astype(jnp.int32), 0,
-                        bins - 1)
-
-    def init(num_features: int) -> AdaptiveHistogramStats:
-        zeros = jnp.zeros((num_features, bins), jnp.int32)
-        return AdaptiveHistogramStats(zeros, zeros)
-
-    def update(stats: AdaptiveHistogramStats, obs: Observations) -> AdaptiveHistogramStats:
-        index = bin_of(obs.feature_times)
-        rows = jnp.broadcast_to(jnp.arange(index.shape[0])[:, None], index.shape)
-        valid = obs.feature_mask.astype(jnp.int32)
-        return AdaptiveHistogramStats(stats.observed.at[rows, index].add(valid),
-                                      stats.matched.at[rows, index].add(valid * (obs.states == 1)))
+    bin_of, init, update = _bin_counts(AdaptiveHistogramStats, period, bin_width, bins)
 
     def predict(stats: AdaptiveHistogramStats, offsets: jax.Array) -> jax.Array:
         return jnp.take(leaf_rates(stats, min_observations, z), bin_of(offsets), axis=1)

@@ -42,21 +42,7 @@ def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> Tempor
     if bins < 1 or abs(bins * bin_width - period) > 1e-9 * period:
         raise ValueError(f"period = {period!r} must be a multiple of bin_width = {bin_width!r}")
 
-    def bin_of(offsets):
-        # fmod is exact in floating point, so the bin of an integer-second offset is exact.
-        return jnp.clip(jnp.floor(jnp.mod(offsets, period) / bin_width).astype(jnp.int32), 0,
-                        bins - 1)
-
-    def init(num_features: int) -> HistogramStats:
-        zeros = jnp.zeros((num_features, bins), jnp.int32)
-        return HistogramStats(zeros, zeros)
-
-    def update(stats: HistogramStats, obs: Observations) -> HistogramStats:
-        index = bin_of(obs.feature_times)
-        rows = jnp.broadcast_to(jnp.arange(index.shape[0])[:, None], index.shape)
-        valid = obs.feature_mask.astype(jnp.int32)
-        return HistogramStats(stats.observed.at[rows, index].add(valid),
-                              stats.matched.at[rows, index].add(valid * (obs.states == 1)))
+    bin_of, init, update = _bin_counts(HistogramStats, period, bin_width, bins)
 
     def predict(stats: HistogramStats, offsets: jax.Array) -> jax.Array:
         observed = jnp.take(stats.observed, bin_of(offsets), axis=1).astype(jnp.float32)
@@ -68,6 +54,30 @@ def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> Tempor
 
     return make_model("time_histogram", {"period": period, "bin_width": bin_width},
                       Kernel(init, update, predict))
+
+
+def _bin_counts(stats_type, period: float, bin_width: float, bins: int):
+    """The counting shared by the histogram models: (bin_of, init, update). bin_of(offsets) is the
+    int32 bin of (offset mod period) in bins of bin_width seconds; init(F) and update(stats, obs)
+    give stats_type(observed, matched), [F, bins] int32 observations and +1 states per bin."""
+
+    def bin_of(offsets):
+        # fmod is exact in floating point, so the bin of an integer-second offset is exact.
+        return jnp.clip(jnp.floor(jnp.mod(offsets, period) / bin_width).astype(jnp.int32), 0,
+                        bins - 1)
+
+    def init(num_features: int):
+        zeros = jnp.zeros((num_features, bins), jnp.int32)
+        return stats_type(zeros, zeros)
+
+    def update(stats, obs: Observations):
+        index = bin_of(obs.feature_times)
+        rows = jnp.broadcast_to(jnp.arange(index.shape[0])[:, None], index.shape)
+        valid = obs.feature_mask.astype(jnp.int32)
+        return stats_type(stats.observed.at[rows, index].add(valid),
+                          stats.matched.at[rows, index].add(valid * (obs.states == 1)))
+
+    return bin_of, init, update
 
 
 register(ModelSpec(
