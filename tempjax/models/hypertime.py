@@ -5,12 +5,13 @@ modelled by Gaussian mixtures in that space.
 Hypertime. A time t becomes the point y(t) = (cos 2 pi t / T_k, sin 2 pi t / T_k), k = 1 .. K, of a
 2K-dimensional torus. The periods are given, or chosen as the authors' expansion does: T_1 is the
 strongest period of FreMEn's spectrum of the states (largest |c| among the candidates
-max_period // k, ties to the longer period), and each further T_k the strongest period of the
-spectrum of the residual x - P(t) of the model with the periods before it (a period already taken
-excluded). The authors stop expanding when the error grows; here K is fixed, so that every fit is
-one fixed sequence of array operations (batched over features, jit-able). The phases come from
-the project's exact reduction (tempjax._phase): t is reduced modulo T_k before any float32
-trigonometry, so epoch clocks lose nothing.
+max_period // k, ties to the longer period; powers that float32 rounding cannot tell apart are
+ties, so that the choice does not depend on the batch's layout), and each further T_k the
+strongest period of the spectrum of the residual x - P(t) of the model with the periods before it
+(a period already taken excluded). The authors stop expanding when the error grows; here K is
+fixed, so that every fit is one fixed sequence of array operations (batched over features,
+jit-able). The phases come from the project's exact reduction (tempjax._phase): t is reduced
+modulo T_k before any float32 trigonometry, so epoch clocks lose nothing.
 
 Mixtures. As the authors' CHyperTime (chronorobotics' hypertime-RAL, fremen_basic): one
 C-component Gaussian mixture (full covariances) is fitted by EM to the hypertime points of the
@@ -59,6 +60,9 @@ __all__ = ["hypertime"]
 
 _POWER_BLOCK = 64  # features per block of the residual spectra
 _TINY = 1e-30  # floor of weights and counts inside logarithms and divisions
+# Amplitudes of residual spectra closer than this are ties: 32 float32 steps of 1, the scale of
+# the states (phasor and summation rounding over a buffer, the estimate's own rounding).
+_AMPLITUDE_ROUNDING = 32 * float(np.finfo(np.float32).eps)
 _HALF_LOG_TAU = 0.5 * math.log(2 * math.pi)
 _EXACT = jax.lax.Precision.HIGHEST  # float32 products (GPUs would round inputs to TF32)
 
@@ -186,13 +190,19 @@ def _kernel(settings: _Settings) -> Kernel:
         chosen = []
         for _ in range(settings.selected):
             power = _power(jnp.where(valid, x - estimate, 0.0) / n, times, table)
+            rounding = _rounding(power)
             if groups is not None:
                 power = jax.ops.segment_sum(power, groups, num_segments=len(count))[groups]
+                rounding = jax.ops.segment_sum(rounding, groups, num_segments=len(count))[groups]
             candidate = jnp.arange(len(settings.periods))[None, :]
             for index in chosen:
                 power = jnp.where(candidate == index[:, None], -jnp.inf, power)
-            # argmax takes the first maximum: the longer period among equal powers, as FreMEn.
-            chosen.append(jnp.argmax(power, axis=1).astype(jnp.int32))
+            # Powers that float32 rounding cannot tell apart are ties (a flat spectrum: a residual
+            # of one observation, or one of rounding noise only), which would otherwise go to
+            # whichever candidate the buffer's size and the batch's blocking favour: the longer
+            # period among them (the first), as FreMEn.
+            tie = power >= jnp.max(power, axis=1, keepdims=True) - rounding
+            chosen.append(jnp.argmax(tie, axis=1).astype(jnp.int32))
             fitted = fitted_at(jnp.stack(chosen, axis=1))
             estimate = predict(fitted, times, own_times=True)
         return fitted
@@ -229,6 +239,17 @@ def _power(residual, times, table):
         return jnp.sum(sums ** 2, axis=1)
 
     return jax.lax.map(one, (residual, times)).reshape(blocks * block, -1)[:features]
+
+
+def _rounding(power):
+    """[F, 1] bound of the float32 rounding error of a feature's powers [F, candidates].
+
+    The residual is at most 1 per observation and is itself known to about one float32 step of 1
+    (the estimate's rounding), so each |c_k| is uncertain by about _AMPLITUDE_ROUNDING and each
+    power |c_k|^2 by 2 |c_k| delta + delta^2 (delta that bound, |c_k| the feature's strongest).
+    """
+    amplitude = jnp.sqrt(jnp.max(power, axis=1, keepdims=True))
+    return 2 * _AMPLITUDE_ROUNDING * amplitude + _AMPLITUDE_ROUNDING ** 2
 
 
 def _hypertime(offsets, table, index):
