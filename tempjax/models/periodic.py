@@ -513,5 +513,6 @@ register(ModelSpec(
     invalid=({"order": 0}, {"order": -1}, {"l2": -1.0}, {"learning_rate": 0.0},
              {"max_period": 3600}, {"order": 85}, {"check_every": 0}, {"tolerance": -1.0},
              {"steps": -3}),
-    # As FreMEn's (fremen.py): float32 offsets of fractional times through short periods.
-    tolerance=5e-5))
+    # FreMEn's float32 phase error (fremen.py), plus the Adam fit's float32 rounding, which differs
+    # between a jitted and an eager fit on older XLA (7.9e-5 seen on jax 0.6.1).
+    tolerance=2e-4))
