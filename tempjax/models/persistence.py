@@ -35,8 +35,9 @@ import numpy as np
 
 from .. import _checks
 from .._special import log1mexp, log_e1
-from .._time import earliest, to_absolute, to_offsets
+from .._time import to_absolute
 from ..history import History, Observations
+from ._mixture_filter import start_times
 from .base import Kernel, ModelState, TemporalModel, make_model
 from .registry import ModelSpec, Option, number_or_numbers, register
 
@@ -165,17 +166,7 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
                                num_parameters)
         arrays = {name: _pad(np.broadcast_to(value, (num_features,)), padded, value.flat[0])
                   for name, value in per_feature.items()}
-        reference, start = None, np.full(padded, np.nan, np.float32)
-        if initialization_time is not None:
-            times = _checks.as_numeric("initialization_time", initialization_time)
-            if times.ndim > 1 or (times.ndim == 1 and len(times) != num_features):
-                raise ValueError(f"initialization_time must be a scalar or have shape "
-                                 f"({num_features},), got {times.shape}")
-            _checks.check_finite("initialization_time", times)
-            times = np.broadcast_to(times, (num_features,))
-            reference = earliest(times)
-            start[:num_features] = to_offsets(times, reference)
-        arrays["start"] = start
+        reference, arrays["start"] = start_times(num_features, padded, initialization_time)
         return reference, arrays
 
     return make_model("persistence", params, _KERNEL, _check_time_order, init_options)
