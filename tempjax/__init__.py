@@ -6,6 +6,10 @@ and the optional extras, is imported on first use, e.g. `tempjax.evaluation`.
 """
 import importlib
 
+from . import _compilation_cache
+
+_compilation_cache.enable()  # before the first compilation, so that every program is kept
+
 from . import heading, models, navigation, repeat, strategies
 from .history import KEYPOINT_FIELDS, History, Observations
 from .io import read_history, write_history

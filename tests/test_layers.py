@@ -19,10 +19,11 @@ LAYERS = {
     "tempjax.strategies": CORE, "tempjax.heading": CORE, "tempjax.repeat": CORE,
     "tempjax.navigation": CORE, "tempjax._checks": CORE, "tempjax._time": CORE,
     "tempjax._phase": CORE, "tempjax._special": CORE, "tempjax._aligned": CORE,
-    "tempjax._native": CORE, "tempjax._sharding": CORE,
+    "tempjax._native": CORE, "tempjax._sharding": CORE, "tempjax._cache": CORE,
+    "tempjax._compilation_cache": CORE,
     "tempjax.vision": HARNESS, "tempjax.datasets": HARNESS, "tempjax.evaluation": HARNESS,
     "tempjax.plot": HARNESS, "tempjax._progress": HARNESS, "tempjax._optional": HARNESS,
-    "tempjax._cache": HARNESS, "tempjax._staging": HARNESS, "tempjax.ros": HARNESS,
+    "tempjax._staging": HARNESS, "tempjax.ros": HARNESS,
     "tempjax.store": HARNESS, "tempjax.distributed": HARNESS, "tempjax.features": HARNESS,
     "tempjax.cli": CLI, "tempjax.__main__": CLI,
 }
