@@ -14,27 +14,52 @@ from . import BENCHMARKS
 from ._harness import format_table
 
 
+_MAX_SIZE = 2**31 - 1  # the kernels index features with int32
+
+
+def _sizes(text: str) -> list[int]:
+    """Comma-separated whole numbers of features in [1, 2**31 - 1], e.g. `1e4,1e5`."""
+    sizes = []
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        try:
+            value = float(item)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{item!r} is not a number of features (e.g. "
+                                             "1e4,1e5)") from None
+        if not (1 <= value <= _MAX_SIZE and value == int(value)):
+            raise argparse.ArgumentTypeError(f"{item!r} is not a whole number of features in "
+                                             f"[1, {_MAX_SIZE}]")
+        sizes.append(int(value))
+    if not sizes:
+        raise argparse.ArgumentTypeError(f"{text!r} names no size (e.g. 1e4,1e5)")
+    return sizes
+
+
+def _repeats(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not >= 1")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("names", nargs="*", metavar="NAME",
                         help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
-    parser.add_argument("--sizes", default="1e4,1e5,1e6",
+    parser.add_argument("--sizes", type=_sizes, default="1e4,1e5,1e6",
                         help="comma-separated numbers of features (default: 1e4,1e5,1e6)")
-    parser.add_argument("--repeats", type=int, default=5, help="timed runs per case (median)")
+    parser.add_argument("--repeats", type=_repeats, default=5,
+                        help="timed runs per case (median)")
     parser.add_argument("--out", default="bench-results.json", help="JSON file to write")
 
 
 def run(args) -> int:
-    names = args.names or BENCHMARKS
-    unknown = sorted(set(names) - set(BENCHMARKS))
-    if unknown:
-        raise ValueError(f"unknown benchmark(s) {unknown}; choose from {BENCHMARKS}")
-    sizes = [int(float(s)) for s in args.sizes.split(",") if s]
-    if args.repeats < 1:
-        raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     rows = []
-    for name in names:
+    for name in args.names or BENCHMARKS:
         module = importlib.import_module(f"benchmarks.bench_{name}")
-        rows += module.run(sizes, args.repeats)
+        rows += module.run(args.sizes, args.repeats)
     print(format_table(rows), flush=True)
     report = {"created": time.strftime("%Y-%m-%dT%H:%M:%S"), "jax": jax.__version__,
               "device": str(jax.devices()[0]), "machine": platform.machine(),
@@ -48,7 +73,12 @@ def run(args) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    unknown = sorted(set(args.names) - set(BENCHMARKS))
+    if unknown:
+        parser.error(f"unknown benchmark(s) {', '.join(unknown)}; choose from "
+                     f"{', '.join(BENCHMARKS)}")
+    return run(args)
 
 
 if __name__ == "__main__":

@@ -41,6 +41,8 @@ def as_origin(name: str, value) -> int:
         raise TypeError(f"{name} must be an integer number of seconds, got {value!r}") from None
     if not math.isfinite(as_float) or as_float != math.floor(as_float):
         raise ValueError(f"{name} must be an integer number of seconds, got {value!r}")
+    if abs(as_float) > TIME_LIMIT:
+        raise ValueError(f"{name} = {value!r} s is beyond +-2**53 s, the times tempjax holds")
     return int(as_float)
 
 

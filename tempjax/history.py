@@ -10,6 +10,7 @@ offsets from it; the kernels only ever see the offsets.
 from __future__ import annotations
 
 import math
+import re
 import zipfile
 import zlib
 from pathlib import Path
@@ -215,10 +216,15 @@ class History:
         empty maps and zero-state features, which change no result)."""
         if not pad:
             return Observations(self._states, self._offsets, self._mask, self._feature_map)
-        num_features = bucket(self.num_features) if num_features is None else num_features
+        num_features = (bucket(self.num_features) if num_features is None
+                        else _checks.count("num_features", num_features))
         stored = len(self._padded.states)
         if num_features > stored:
-            return pad_observations(self._padded, num_features)
+            try:
+                return pad_observations(self._padded, num_features)
+            except MemoryError:
+                raise ValueError(f"num_features = {num_features}: the padded arrays do not fit "
+                                 "in memory") from None
         if num_features < self.num_features:
             raise ValueError(f"num_features = {num_features} is less than the history's "
                              f"{self.num_features}")
@@ -347,16 +353,17 @@ def checked_visit(times, states, visited, rows: int, num_features: int, origin: 
 
 
 def read_npz(path, required, optional=(), what: str = "the expected .npz file") -> dict:
-    """The arrays of an .npz file holding the `required` and some of the `optional` names only,
-    each member's declared size checked against the archive's before anything is allocated and
-    nothing pickled loaded; damage of any kind is a ValueError naming the file (so that a cache
-    can recompute the entry)."""
+    """The arrays of an .npz file holding the `required` and some of the `optional` names only
+    (`optional`: names, or a compiled pattern that the other names match in full), each member's
+    declared size checked against the archive's before anything is allocated and nothing pickled
+    loaded; damage of any kind is a ValueError naming the file (so that a cache can recompute the
+    entry)."""
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as archive:
             members = {info.filename: info for info in archive.infolist()}
             for name in members:
-                if not name.endswith(".npy") or name[:-4] not in (*required, *optional):
+                if not name.endswith(".npy") or not _member_allowed(name[:-4], required, optional):
                     raise ValueError(f"unexpected member {name!r}")
             missing = [key for key in required if key + ".npy" not in members]
             if missing:
@@ -384,6 +391,14 @@ def read_npz(path, required, optional=(), what: str = "the expected .npz file") 
             MemoryError, NotImplementedError, RuntimeError) as error:
         raise ValueError(f"{path}: not {what} ({error})") from None
     return fields
+
+
+def _member_allowed(key: str, required, optional) -> bool:
+    if key in required:
+        return True
+    if isinstance(optional, re.Pattern):
+        return optional.fullmatch(key) is not None
+    return key in optional
 
 
 def _validated(fields: dict) -> History:
@@ -468,7 +483,7 @@ def _keypoints(keypoints, num_features: int):
 def _ids(ids, num_features: int):
     if ids is None:
         return None
-    ids = np.asarray(ids)
+    ids = _checks.as_array("ids", ids)
     if ids.ndim != 1 or len(ids) != num_features:
         raise ValueError(f"ids must have shape ({num_features},), got {ids.shape}")
     return ids.astype(str)

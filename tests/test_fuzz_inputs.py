@@ -115,6 +115,8 @@ def test_load_refuses_a_header_declaring_1e16_elements_without_allocating(tmp_pa
     path = tmp_path / "huge.npz"
     with zipfile.ZipFile(path, "w") as archive:
         for key, value in arrays.items():
+            if key == "ids":
+                continue
             buffer = io.BytesIO()
             np.lib.format.write_array(buffer, value)
             archive.writestr(key + ".npy", buffer.getvalue())
@@ -171,6 +173,7 @@ def test_an_origin_too_far_for_float32_offsets_is_refused_and_a_near_one_is_exac
     np.testing.assert_array_equal(history.times, times)
 
 
+@pytest.mark.filterwarnings("ignore::tempjax._time.TimeScaleWarning")
 @settings(max_examples=40, deadline=None, database=None, derandomize=True)
 @given(st.lists(st.integers(-(2**63), 2**63 - 1), min_size=1, max_size=6),
        st.integers(-(2**62), 2**62) | st.none())
@@ -266,6 +269,26 @@ def test_ragged_lists_are_refused_naming_the_argument():
         tj.History.from_maps([[1.0, 2.0]], [[1, 1], [1]], [0, 0])
     with pytest.raises(ValueError, match="mask must be a rectangular array"):
         tj.History.from_events([[1.0, 2.0]], [[1, 1]], mask=[[True, True], [True]])
+    with pytest.raises(ValueError, match="feature_map must be a rectangular array"):
+        tj.History.from_maps([[1.0, 2.0]], [[1, 1]], [[0], [0, 1]])
+    with pytest.raises(ValueError, match="keypoints must be a rectangular array"):
+        tj.History.from_events([[1.0, 2.0]], [[1, 1]], keypoints=[[1.0] * 6, [1.0]])
+    with pytest.raises(ValueError, match="ids must be a rectangular array"):
+        tj.History.from_events([[1.0, 2.0]], [[1, 1]], ids=[["a"], ["b", "c"]])
+    with pytest.raises(ValueError, match="times must be a rectangular array"):
+        small_history().append_visit([[1.0], [2.0, 3.0]], [1, 1])
+
+
+def test_an_origin_beyond_the_supported_range_is_refused_naming_it():
+    with pytest.raises(ValueError, match=r"origin = 1e\+300 s is beyond \+-2\*\*53 s"):
+        tj.History.from_events([[1.0, 2.0]], [[1, 1]], origin=1e300)
+
+
+def test_padding_to_more_features_than_memory_holds_names_num_features():
+    with pytest.raises(ValueError, match=r"num_features = 1099511627776: the padded arrays do not"):
+        small_history().observations(pad=True, num_features=2**40)
+    with pytest.raises(TypeError, match="num_features must be an integer"):
+        small_history().observations(pad=True, num_features=2.5)
 
 
 # -- history text files name the file and line --------------------------------------------------
@@ -313,6 +336,88 @@ def test_local_map_matrices_that_do_not_match_their_data_name_the_file(tmp_path,
     path = tmp_path / "map_0.yaml"
     path.write_text(HUGE_MATRIX.format(rows=rows, cols=cols, dt=dt))
     refused_naming(path, lambda: read_local_map(path))
+
+
+def local_map_text(keypoint="[ 1., 2., 3., 4., 5., 0, -1 ]", dt="u", data="[ 1 ]"):
+    return (f"%YAML:1.0\n---\nKeypoints: [ {keypoint} ]\nDescriptors: !!opencv-matrix\n"
+            f"   rows: 1\n   cols: 1\n   dt: {dt}\n   data: {data}\n")
+
+
+@pytest.mark.parametrize("text, match", [
+    (local_map_text(keypoint="[ 1., 2., 3., 4., 5., 0, 1e12 ]"),
+     r"Keypoints\[0\]\[6\] = 1000000000000.0 is not a class_id"),
+    (local_map_text(keypoint="[ 1., 2., 3., 4., 5., 0, 1.5 ]"),
+     r"Keypoints\[0\]\[6\] = 1.5 is not a class_id"),
+    (local_map_text(dt="d", data="[ 1e300 ]"), r"Descriptors\[0, 0\] = 1e\+300 is beyond"),
+    (local_map_text(dt="i", data="[ 16777217 ]"), r"Descriptors\[0, 0\] = 16777217 is beyond"),
+    (local_map_text(dt="f", data="[ .nan ]"), r"Descriptors\[0, 0\] = nan is not finite"),
+])
+def test_local_map_values_int32_and_float32_cannot_hold_are_refused(tmp_path, text, match):
+    path = tmp_path / "map_0.yaml"
+    path.write_text(text)
+    refused_naming(path, lambda: read_local_map(path), match=match)
+
+
+def test_local_map_descriptors_float32_holds_are_read_exactly(tmp_path):
+    path = tmp_path / "map_0.yaml"
+    path.write_text(local_map_text(dt="d", data="[ 0.5 ]"))
+    local_map = read_local_map(path)
+    assert local_map.descriptors.dtype == np.float32 and local_map.descriptors.tolist() == [[0.5]]
+
+
+# -- Perpetua presence sequences: damaged files and arrays name the file --------------------------
+
+def presence_arrays():
+    return dict(l0_obs=np.array([1.0, 0.0]), l0_obs_t=np.array([0.0, 0.5]),
+                l0_gt_obs=np.array([1.0]), l0_gt_t=np.array([0.0]))
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda a: a.__setitem__("l0_obs_t", np.array([0.0, np.nan])), r"l0_obs_t\[1\] = nan"),
+    (lambda a: a.__setitem__("l0_obs_t", np.array([0.0, 1e300])), r"l0_obs_t\[1\] = 1e\+300 s"),
+    (lambda a: a.__setitem__("l0_obs", np.array(["a", "b"])), r"l0_obs must be numeric"),
+    (lambda a: a.__setitem__("l0_gt_t", np.array([[0.0, 1.0]])), r"l0_gt_obs has 1 entries"),
+    (lambda a: a.__setitem__("l0_gt_obs", np.array([0.5])), r"l0_gt_obs\[0\] = 0.5 is not 0"),
+    (lambda a: a.pop("l0_gt_t"), r"landmark 0 has no 'l0_gt_obs' and 'l0_gt_t' pair"),
+])
+def test_presence_sequences_with_bad_arrays_name_the_file(tmp_path, damage, match):
+    arrays = presence_arrays()
+    damage(arrays)
+    path = tmp_path / "room.npz"
+    np.savez(path, **arrays)
+    refused_naming(path, lambda: tj.datasets.read_presence_sequence(path), match=match)
+
+
+def test_damaged_presence_sequence_files_name_the_file(tmp_path):
+    path = tmp_path / "room.npz"
+    np.savez(path, **presence_arrays())
+    content = path.read_bytes()
+    for data in (content[: len(content) // 2], b"", b"not an npz"):
+        path.write_bytes(data)
+        refused_naming(path, lambda: tj.datasets.read_presence_sequence(path),
+                       match="not a Perpetua presence sequence")
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=r"l0_obs_t\[0\] = 0.0 s \(shifted by 1e\+300 s\)"):
+        tj.datasets.read_presence_sequence(path, shift=1e300)
+
+
+# -- the benchmark runner's arguments --------------------------------------------------------------
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--sizes", "abc"], "argument --sizes: 'abc' is not a number of features"),
+    (["--sizes", "0"], "argument --sizes: '0' is not a whole number of features in [1, "),
+    (["--sizes", "1e4,-5"], "argument --sizes: '-5' is not a whole number of features"),
+    (["--sizes", "1.5"], "argument --sizes: '1.5' is not a whole number of features"),
+    (["--sizes", ","], "argument --sizes: ',' names no size"),
+    (["--repeats", "0"], "argument --repeats: '0' is not >= 1"),
+    (["nosuch"], "unknown benchmark(s) nosuch; choose from counting"),
+])
+def test_benchmark_arguments_are_checked_by_the_parser(capsys, arguments, message):
+    from benchmarks.__main__ import main
+    with pytest.raises(SystemExit) as caught:
+        main(arguments)
+    assert caught.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 # -- warnings for times that make the temporal models meaningless --------------------------------
@@ -516,8 +621,8 @@ def tiny_image(tmp_path_factory):
 @given(names=st.sets(st.sampled_from(["0101.png", "0201.png", "0102.png", "0202.png", "1.png",
                                       "0101.ppm"]), max_size=4),
        angles=table_text() | st.none(), pairwise=table_text() | st.none(),
-       times=table_text() | st.none())
-def test_fuzz_load_grief(tmp_path_factory, tiny_image, names, angles, pairwise, times):
+       times=table_text() | st.none(), noise=st.binary(max_size=4))
+def test_fuzz_load_grief(tmp_path_factory, tiny_image, names, angles, pairwise, times, noise):
     root = tmp_path_factory.mktemp("grief")
     (root / "images").mkdir()
     (root / "ground_truth").mkdir()
@@ -526,21 +631,46 @@ def test_fuzz_load_grief(tmp_path_factory, tiny_image, names, angles, pairwise, 
     for text, relative in ((angles, "ground_truth/angles.txt"),
                            (pairwise, "ground_truth/location_1.txt"),
                            (times, "session_times.txt")):
-        if text is not None:
-            (root / relative).write_text(text)
+        if text is not None:  # the bytes after the text: a BOM, damage, another encoding
+            (root / relative).write_bytes(noise + text.encode() if noise[:1] == b"\xef"
+                                          else text.encode() + noise)
     dataset = only_value_errors_naming(root, lambda: load_grief(root))
     if dataset is not None:
         assert dataset.images.shape == (len(dataset.places), len(dataset.sessions))
 
 
-@pytest.mark.xfail(strict=True, reason="load_grief reads its tables as UTF-8 without naming the "
-                                       "file on a decoding error (tempjax/datasets/grief.py)")
-def test_grief_tables_with_non_utf8_bytes_name_the_file(tmp_path, tiny_image):
-    (tmp_path / "images").mkdir()
-    (tmp_path / "images" / "0101.png").write_bytes(tiny_image)
-    (tmp_path / "ground_truth").mkdir()
-    (tmp_path / "ground_truth" / "angles.txt").write_bytes(b"0 \xff\n")
-    refused_naming(tmp_path / "ground_truth" / "angles.txt", lambda: load_grief(tmp_path))
+def grief_folder(root, tiny_image, angles=b"0\n"):
+    (root / "images").mkdir()
+    (root / "images" / "0101.png").write_bytes(tiny_image)
+    (root / "ground_truth").mkdir()
+    (root / "ground_truth" / "angles.txt").write_bytes(angles)
+    return root
+
+
+@pytest.mark.parametrize("table", ["ground_truth/angles.txt", "ground_truth/location_1.txt",
+                                   "session_times.txt"])
+def test_grief_tables_with_non_utf8_bytes_name_the_file(tmp_path, tiny_image, table):
+    root = grief_folder(tmp_path, tiny_image)
+    (root / table).write_bytes(b"0 \xff\n")
+    refused_naming(root / table, lambda: load_grief(root), match=r"line 1: byte 0xff .* not UTF-8")
+
+
+def test_grief_tables_may_start_with_a_byte_order_mark(tmp_path, tiny_image):
+    root = grief_folder(tmp_path, tiny_image, angles=b"\xef\xbb\xbf12.5\n")
+    (root / "session_times.txt").write_bytes(b"\xef\xbb\xbf1700000000\n")
+    dataset = load_grief(root)
+    assert dataset.angles.tolist() == [[12.5]] and dataset.session_times.tolist() == [1700000000]
+
+
+def test_grief_session_times_beyond_the_supported_range_are_refused(tmp_path, tiny_image):
+    root = grief_folder(tmp_path, tiny_image)
+    with pytest.raises(ValueError, match=r"session_times\[0\] = 18446744073709551615 s is beyond"):
+        load_grief(root, session_times=np.array([2**64 - 1], np.uint64))
+    with pytest.raises(ValueError, match=r"spacing = 1e\+300 s puts session 1 at 1e\+300 s"):
+        load_grief(root, spacing=1e300)  # int64 seconds would wrap
+    (root / "session_times.txt").write_text("1e300\n")
+    refused_naming(root / "session_times.txt", lambda: load_grief(root),
+                   match=r"session_times\[0\] = 1e\+300 s is beyond")
 
 
 MAP_LINES = st.sampled_from([
@@ -555,15 +685,40 @@ MAP_LINES = st.sampled_from([
 
 
 @FUZZ
-@given(lines=st.lists(MAP_LINES, max_size=5, unique=True), header=st.booleans())
-def test_fuzz_read_local_map(tmp_path, lines, header):
+@given(lines=st.lists(MAP_LINES, max_size=5, unique=True), header=st.booleans(),
+       noise=st.binary(max_size=6))
+def test_fuzz_read_local_map(tmp_path, lines, header, noise):
     path = tmp_path / "route_1.5.yaml"
-    path.write_text(("%YAML:1.0\n---\n" if header else "") + "\n".join(lines) + "\n")
+    path.write_bytes((("%YAML:1.0\n---\n" if header else "") + "\n".join(lines) + "\n").encode()
+                     + noise)
     local_map = only_value_errors_naming(path, lambda: read_local_map(path))
     if local_map is not None:
         assert len(local_map.keypoints) == len(local_map.descriptors) and local_map.distance == 1.5
         write_local_map(tmp_path / "again_1.5.yaml", ImageFeatures(
             np.c_[local_map.keypoints], local_map.descriptors))
+
+
+PRESENCE_VALUES = st.sampled_from([np.array([1.0, 0.0]), np.array([0.0, 0.5]), np.array([1]),
+                                   np.array([0.0, np.nan]), np.array([0.0, 1e300]),
+                                   np.array([[0.0, 1.0]]), np.array(["a", "b"]),
+                                   np.array([True, False]), np.zeros(0), np.array(7)])
+
+
+@FUZZ
+@given(arrays=st.dictionaries(st.sampled_from(["l0_obs", "l0_obs_t", "l0_gt_obs", "l0_gt_t",
+                                               "l12_obs", "l12_obs_t", "l12_gt_obs", "l12_gt_t",
+                                               "lx_obs", "other"]),
+                              PRESENCE_VALUES, max_size=8),
+       cut=st.none() | st.integers(0, 2000))
+def test_fuzz_read_presence_sequence(tmp_path, arrays, cut):
+    path = tmp_path / "fuzz.npz"
+    np.savez(path, **arrays)
+    if cut is not None:
+        path.write_bytes(path.read_bytes()[:cut])
+    sequence = only_value_errors_naming(path, lambda: tj.datasets.read_presence_sequence(path))
+    if sequence is not None:
+        assert sequence.detections.num_features == sequence.truth.num_features == len(
+            sequence.landmarks)
 
 
 # -- helpers for caches: a damaged or inconsistent entry is recognised, never a raw error ----------

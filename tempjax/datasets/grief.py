@@ -23,6 +23,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import _checks
+from .._time import TIME_LIMIT
+from ..io._text import text_lines
 
 IMAGE_SUFFIXES = (".png", ".ppm", ".pgm", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 DAY = 86400
@@ -145,12 +147,16 @@ def load_grief(root, session_times=None, spacing: float = 30 * DAY) -> GriefData
                 offsets[row] = table
     times_path = root / "session_times.txt"
     if session_times is None and times_path.is_file():
-        session_times = _read_table(times_path).reshape(-1)
-        if len(session_times) != len(sessions):
-            raise ValueError(f"{times_path}: {len(session_times)} times for {len(sessions)} "
-                             "sessions")
-    return GriefDataset(root, images, places, sessions,
-                        _session_times(session_times, sessions, spacing), angles, offsets)
+        table = _read_table(times_path).reshape(-1)
+        if len(table) != len(sessions):
+            raise ValueError(f"{times_path}: {len(table)} times for {len(sessions)} sessions")
+        try:
+            times = _session_times(table, sessions, spacing)
+        except ValueError as error:
+            raise ValueError(f"{times_path}: {error}") from None
+    else:
+        times = _session_times(session_times, sessions, spacing)
+    return GriefDataset(root, images, places, sessions, times, angles, offsets)
 
 
 def _angles_from_pairwise(root: Path, found: dict, angles_path: Path, error=None):
@@ -199,27 +205,26 @@ def _image_files(folder: Path) -> dict:
 def _read_table(path: Path) -> np.ndarray:
     """A whitespace-separated table of numbers; errors name the file and the line."""
     rows, widths = [], []
-    with open(path, encoding="utf-8") as file:
-        for number, line in enumerate(file, start=1):
-            fields = line.split()
-            if not fields:
-                continue
-            values = []
-            for column, text in enumerate(fields, start=1):
-                try:
-                    value = float(text)
-                except ValueError:
-                    raise ValueError(f"{path}, line {number}, column {column}: {text!r} is not a "
-                                     "number") from None
-                if not np.isfinite(value):
-                    raise ValueError(f"{path}, line {number}, column {column}: {text!r} is not "
-                                     "finite")
-                values.append(value)
-            if widths and len(values) != widths[0]:
-                raise ValueError(f"{path}, line {number}: {len(values)} values, but the first row "
-                                 f"has {widths[0]}")
-            rows.append(values)
-            widths.append(len(values))
+    for number, line in text_lines(path):
+        fields = line.split()
+        if not fields:
+            continue
+        values = []
+        for column, text in enumerate(fields, start=1):
+            try:
+                value = float(text)
+            except ValueError:
+                raise ValueError(f"{path}, line {number}, column {column}: {text!r} is not a "
+                                 "number") from None
+            if not np.isfinite(value):
+                raise ValueError(f"{path}, line {number}, column {column}: {text!r} is not "
+                                 "finite")
+            values.append(value)
+        if widths and len(values) != widths[0]:
+            raise ValueError(f"{path}, line {number}: {len(values)} values, but the first row "
+                             f"has {widths[0]}")
+        rows.append(values)
+        widths.append(len(values))
     if not rows:
         raise ValueError(f"{path}: the table is empty")
     return np.array(rows, np.float64)
@@ -228,10 +233,19 @@ def _read_table(path: Path) -> np.ndarray:
 def _session_times(session_times, sessions: np.ndarray, spacing) -> np.ndarray:
     if session_times is None:
         spacing = _checks.positive("spacing", spacing)
+        last = float(sessions.max()) * spacing
+        if last > TIME_LIMIT:  # int64 would wrap; histories hold times up to 2**53 s
+            raise ValueError(f"spacing = {spacing!r} s puts session {int(sessions.max())} at "
+                             f"{last!r} s, beyond +-2**53 s, the times tempjax holds")
         return np.round(sessions * spacing).astype(np.int64)
     times = _checks.as_numeric("session_times", session_times, ndim=1)
     _checks.check_same("len(session_times)", len(times), "number of sessions", len(sessions))
     _checks.check_finite("session_times", times)
+    beyond = np.abs(times.astype(np.float64)) > TIME_LIMIT
+    if beyond.any():
+        index = int(np.flatnonzero(beyond)[0])
+        raise ValueError(f"session_times[{index}] = {times[index].item()!r} s is beyond +-2**53 "
+                         "s, the times tempjax holds (seconds, not milliseconds or nanoseconds?)")
     increasing = np.diff(times) > 0
     if not increasing.all():
         index = int(np.flatnonzero(~increasing)[0]) + 1

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from .. import _checks
 from ..vision import ImageFeatures
 
 PATH_FIELDS = ("distance", "forward", "angular", "flipper")
@@ -95,13 +96,30 @@ def read_local_map(path) -> LocalMap:
     bad = ~np.isfinite(keypoints)
     if bad.any():
         row, column = np.argwhere(bad)[0]
-        raise ValueError(f"{path}: Keypoints[{row}][{column}] = {keypoints[row, column]!r} is not "
-                         "finite")
-    if descriptors.dtype not in (np.uint8, np.float32):
-        descriptors = descriptors.astype(np.float32)
+        value = float(keypoints[row, column])
+        raise ValueError(f"{path}: Keypoints[{row}][{column}] = {value!r} is not finite")
+    class_id = keypoints[:, 6]
+    bad = (class_id != np.round(class_id)) | (np.abs(class_id) > np.iinfo(np.int32).max)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{path}: Keypoints[{row}][6] = {float(class_id[row])!r} is not a "
+                         "class_id (an integer int32 holds)")
+    if descriptors.dtype != np.uint8:
+        descriptors = _float32_descriptors(path, descriptors)
     name = _MAP_NAME.match(path.stem)
-    return LocalMap(keypoints[:, :6].copy(), keypoints[:, 6].astype(np.int32), descriptors, image,
+    return LocalMap(keypoints[:, :6].copy(), class_id.astype(np.int32), descriptors, image,
                     ratings, float(name.group("distance")) if name else None)
+
+
+def _float32_descriptors(path: Path, descriptors: np.ndarray) -> np.ndarray:
+    """Descriptors other than uint8 as float32, refusing (naming the file) values that are not
+    finite or that float32 would round or make infinite."""
+    try:
+        descriptors = _checks.as_float32_values("Descriptors", descriptors)
+        _checks.check_finite("Descriptors", descriptors)
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+    return descriptors.astype(np.float32)
 
 
 def _keypoints(path: Path, node) -> np.ndarray:

@@ -11,9 +11,11 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import _checks
-from ..history import History
+from .._time import TIME_LIMIT
+from ..history import History, read_npz
 
 _KEY = re.compile(r"l(\d+)_obs$")
+_ANY_KEY = re.compile(r".+", re.DOTALL)  # other arrays are allowed (and ignored)
 
 
 class PresenceSequence(NamedTuple):
@@ -28,14 +30,11 @@ class PresenceSequence(NamedTuple):
 
 def read_presence_sequence(path, shift: float = 0.0) -> PresenceSequence:
     """Read one Perpetua .npz sequence; `shift` seconds are added to every time (to put a test
-    sequence after its training sequence on one clock)."""
+    sequence after its training sequence on one clock). Anything damaged or inconsistent is a
+    ValueError naming the file and the array."""
     path = Path(path)
     shift = _checks.real("shift", shift)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-    except (OSError, ValueError) as error:
-        raise ValueError(f"{path}: not a readable .npz file ({error})") from None
+    arrays = read_npz(path, (), _ANY_KEY, "a Perpetua presence sequence (.npz)")
     landmarks = sorted(int(match.group(1)) for key in arrays if (match := _KEY.match(key)))
     if not landmarks:
         raise ValueError(f"{path}: no landmark arrays (l<L>_obs) in {sorted(arrays)}")
@@ -46,28 +45,46 @@ def read_presence_sequence(path, shift: float = 0.0) -> PresenceSequence:
             if time_key not in arrays or value_key not in arrays:
                 raise ValueError(f"{path}: landmark {landmark} has no {value_key!r} and "
                                  f"{time_key!r} pair")
-            values, times = arrays[value_key].ravel(), arrays[time_key].ravel()
+            try:
+                values = _presence(value_key, arrays[value_key])
+                times = _times(time_key, arrays[time_key], shift)
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"{path}: {error}") from None
             if values.shape != times.shape:
                 raise ValueError(f"{path}: {value_key} has {values.size} entries but {time_key} "
                                  f"has {times.size}")
-            series[kind].append((times.astype(np.float64) + shift, values))
-    return PresenceSequence(_events(path, series["obs"], "obs", landmarks),
-                            _events(path, series["gt_obs"], "gt_obs", landmarks),
-                            np.array(landmarks))
+            series[kind].append((times, values))
+    return PresenceSequence(_events(series["obs"]), _events(series["gt_obs"]), np.array(landmarks))
 
 
-def _events(path: Path, series, kind: str, landmarks) -> History:
+def _presence(name: str, values: np.ndarray) -> np.ndarray:
+    values = _checks.as_numeric(name, values).ravel()
+    bad = (values != 0) & (values != 1)
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{name}[{index}] = {values[index].item()!r} is not 0 or 1")
+    return values.astype(np.int8)
+
+
+def _times(name: str, times: np.ndarray, shift: float) -> np.ndarray:
+    """float64 seconds plus `shift`, refusing what histories cannot hold."""
+    times = _checks.as_numeric(name, times).ravel().astype(np.float64)
+    _checks.check_finite(name, times)
+    shifted = times + shift
+    beyond = np.abs(shifted) > TIME_LIMIT
+    if beyond.any():
+        index = int(np.flatnonzero(beyond)[0])
+        raise ValueError(f"{name}[{index}] = {times[index].item()!r} s (shifted by {shift!r} s) "
+                         "is beyond +-2**53 s, the times tempjax holds")
+    return shifted
+
+
+def _events(series) -> History:
     steps = max(len(times) for times, _ in series)
     times = np.zeros((len(series), steps))
     states = np.zeros((len(series), steps), np.int8)
     mask = np.zeros((len(series), steps), bool)
     for row, (row_times, values) in enumerate(series):
-        bad = (values != 0) & (values != 1)
-        if bad.any():
-            index = int(np.flatnonzero(bad)[0])
-            value = float(values[index])
-            raise ValueError(f"{path}: l{landmarks[row]}_{kind}[{index}] = {value!r} is not 0 "
-                             "or 1")
         times[row, :len(row_times)] = row_times
         states[row, :len(values)] = values
         mask[row, :len(row_times)] = True

@@ -6,7 +6,6 @@ different numbers of pairs; the history is read in the event layout.
 """
 from __future__ import annotations
 
-import codecs
 import math
 import warnings
 from pathlib import Path
@@ -15,6 +14,7 @@ import numpy as np
 
 from .._time import TIME_LIMIT
 from ..history import KEYPOINT_FIELDS, History
+from ._text import text_lines
 
 _HEAD = 1 + len(KEYPOINT_FIELDS)
 
@@ -23,20 +23,15 @@ def read_history(path) -> History:
     """Read a BearNav history file; a malformed line raises ValueError with its line number."""
     path = Path(path)
     ids, keypoints, times, states = [], [], [], []
-    try:
-        file = open(path, "rb")
-    except OSError as error:
-        raise ValueError(f"{path}: cannot be read ({error.strerror or error})") from None
-    with file:
-        for number, raw in enumerate(file, start=1):
-            fields = _decoded(path, number, raw).split()
-            if not fields:
-                continue
-            feature_id, point, feature_times, feature_states = _parse_line(path, number, fields)
-            ids.append(feature_id)
-            keypoints.append(point)
-            times.append(feature_times)
-            states.append(feature_states)
+    for number, line in text_lines(path):
+        fields = line.split()
+        if not fields:
+            continue
+        feature_id, point, feature_times, feature_states = _parse_line(path, number, fields)
+        ids.append(feature_id)
+        keypoints.append(point)
+        times.append(feature_times)
+        states.append(feature_states)
     if not ids:
         raise ValueError(f"{path}: no features (the file is empty)")
     steps = max(len(t) for t in times)
@@ -54,17 +49,6 @@ def read_history(path) -> History:
     for warning in caught:  # said of the file
         warnings.warn(f"{path}: {warning.message}", warning.category, stacklevel=2)
     return history
-
-
-def _decoded(path, number: int, raw: bytes) -> str:
-    """A line as text: UTF-8, without the byte-order mark some editors put first."""
-    if number == 1 and raw.startswith(codecs.BOM_UTF8):
-        raw = raw[len(codecs.BOM_UTF8):]
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as error:
-        raise ValueError(f"{path}, line {number}: byte {raw[error.start]:#04x} at byte "
-                         f"{error.start + 1} of the line is not UTF-8 text") from None
 
 
 def _parse_line(path, number, fields):
