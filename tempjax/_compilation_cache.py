@@ -9,10 +9,9 @@ into the process, so it is used only in a folder no other user can write.
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from pathlib import Path
-
-import jax
 
 from ._cache import check_private, default_cache_folder
 
@@ -41,7 +40,7 @@ def enable() -> Path | None:
     _decided = True
     if os.environ.get(ENVIRONMENT, "1").strip() in ("", "0"):
         return None
-    if jax.config.jax_compilation_cache_dir or not jax.config.jax_enable_compilation_cache:
+    if _configured():
         return None
     target = folder()
     try:
@@ -53,8 +52,33 @@ def enable() -> Path | None:
                       f"{ENVIRONMENT}=0 to run without it and without this warning)",
                       RuntimeWarning, stacklevel=2)
         return None
-    jax.config.update("jax_compilation_cache_dir", str(target))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", MIN_ENTRY_BYTES)
+    _set({"jax_compilation_cache_dir": str(target),
+          "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_SECONDS,
+          "jax_persistent_cache_min_entry_size_bytes": MIN_ENTRY_BYTES})
     _folder = target
     return target
+
+
+# `import tempjax` loads no JAX (the command line parses without it): before JAX is loaded, its
+# settings are read from the environment, where JAX reads them when it is.
+
+
+def _configured() -> bool:
+    """Whether JAX's cache is configured already (a folder, or turned off)."""
+    if "jax" in sys.modules:
+        import jax
+
+        return bool(jax.config.jax_compilation_cache_dir
+                    or not jax.config.jax_enable_compilation_cache)
+    return bool(os.environ.get("JAX_COMPILATION_CACHE_DIR")) or os.environ.get(
+        "JAX_ENABLE_COMPILATION_CACHE", "true").strip().lower() in ("0", "false", "no", "off")
+
+
+def _set(settings: dict) -> None:
+    if "jax" in sys.modules:
+        import jax
+
+        for name, value in settings.items():
+            jax.config.update(name, value)
+    else:
+        os.environ.update({name.upper(): str(value) for name, value in settings.items()})

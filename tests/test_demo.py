@@ -9,7 +9,7 @@ import tempjax as tj
 from tempjax.cli import demo, main
 
 TINY = ["--maps", "6", "--features-per-map", "40", "--days", "10", "--train-days", "7",
-        "--seed", "1", "--no-progress"]
+        "--seed", "1", "--quiet"]
 
 
 def table_rows(printed: str) -> dict:
@@ -72,5 +72,5 @@ def test_experiment_scores_the_later_traversals():
 
 
 def test_bad_split_is_a_clean_error(capsys):
-    assert main(["demo", "--days", "5", "--train-days", "5", "--maps", "2", "--no-progress"]) == 2
+    assert main(["demo", "--days", "5", "--train-days", "5", "--maps", "2", "--quiet"]) == 2
     assert "train_days must be in [1, 4]" in capsys.readouterr().err

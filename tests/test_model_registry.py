@@ -112,7 +112,7 @@ def test_option_readers_say_what_they_expected():
     for reader, text, message in [(registry.integer, "2.5", "an integer"),
                                   (registry.number, "x", "a number"),
                                   (registry.numbers, "1,,2", "comma-separated numbers"),
-                                  (registry.flag, "maybe", "true or false"),
+                                  (registry.flag, "maybe", "true/false, yes/no, on/off or 1/0"),
                                   (registry.or_none(registry.numbers), "x", "or 'none'")]:
         with pytest.raises(ValueError, match=message):
             reader(text)

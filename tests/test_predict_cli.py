@@ -94,7 +94,7 @@ def test_csv_from_a_bearnav_file_and_other_models(saved, tmp_path):
     (["--order", "x", "--at", "0"], "--order 'x': expected a number"),
     (["--order", "-2", "--at", "0"], "order must be >= 0"),
     (["--model", "periodic", "--shared", "maybe", "--at", "0"],
-     "--shared 'maybe': expected true or false"),
+     "--shared 'maybe': expected true/false, yes/no, on/off or 1/0"),
     (["--periods", "86400,day", "--at", "0"],
      "--periods '86400,day': expected comma-separated numbers or 'none'"),
     (["--at", "yesterday"], "neither unix seconds nor an ISO 8601 date"),

@@ -148,8 +148,8 @@ def test_save_and_load(route, tmp_path):
 
 def test_simulate_command(tmp_path, capsys):
     out, text = tmp_path / "r.npz", tmp_path / "r.txt"
-    code = main(["simulate", str(out), "--maps", "3", "--features-per-map", "5", "--days", "2",
-                 "--seed", "7", "--text", str(text)])
+    code = main(["simulate", "--out", str(out), "--maps", "3", "--features-per-map", "5",
+                 "--days", "2", "--seed", "7", "--text", str(text)])
     assert code == 0
     printed = capsys.readouterr().out
     assert "3 maps, 15 features" in printed and str(truth_path(out)) in printed
@@ -163,5 +163,5 @@ def test_simulate_command(tmp_path, capsys):
 
 
 def test_simulate_command_bad_size(tmp_path, capsys):
-    assert main(["simulate", str(tmp_path / "r.npz"), "--maps", "0"]) == 2
+    assert main(["simulate", "--out", str(tmp_path / "r.npz"), "--maps", "0"]) == 2
     assert "num_maps must be >= 1" in capsys.readouterr().err

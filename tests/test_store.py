@@ -195,9 +195,10 @@ def test_cli_imports_and_exports_npz_and_bearnav_text(tmp_path, capsys):
     assert cli(["store", "import", str(tmp_path / "maps.npz"), url, "--block-features", "16"]) == 0
     assert cli(["store", "import", str(tmp_path / "events.txt"), url, "--route", "ev"]) == 0
     assert tj.store.open(url).routes == ["ev", "maps"]
-    assert cli(["store", "export", url, str(tmp_path / "back.npz"), "--route", "maps"]) == 0
+    assert cli(["store", "export", url, "--out", str(tmp_path / "back.npz"),
+                "--route", "maps"]) == 0
     assert tj.History.load(tmp_path / "back.npz") == history
-    assert cli(["store", "export", url, str(tmp_path / "back.txt"), "--route", "ev"]) == 0
+    assert cli(["store", "export", url, "--out", str(tmp_path / "back.txt"), "--route", "ev"]) == 0
     assert (tmp_path / "back.txt").read_text() == (tmp_path / "events.txt").read_text()
-    assert cli(["store", "export", url, str(tmp_path / "back.txt")]) == 2
+    assert cli(["store", "export", url, "--out", str(tmp_path / "back.txt")]) == 2
     assert "holds 2 routes" in capsys.readouterr().err

@@ -20,6 +20,7 @@ from ..datasets.simulate import DAY, SimulatedRoute
 from ..history import History
 from ..models import TemporalModel, fit
 from ..repeat import Visits, replay
+from . import _options
 from .simulate import add_route_arguments, describe, route_from_args
 
 
@@ -75,18 +76,24 @@ class Table(NamedTuple):
     notes: tuple = ()
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "demo", help="simulate a route and compare the temporal models on it",
-        description="Simulate a teach-and-repeat route, fit every temporal model on the first "
-                    "--train-days, predict the later traversals and print how well each model's "
-                    "scores pick the features that were then matched correctly.")
+def register(parser) -> None:
+    parser.description = (
+        "Simulate a teach-and-repeat route, fit every temporal model on the first --train-days, "
+        "predict the later traversals and print how well each model's scores pick the features "
+        "that were then matched correctly.")
     add_route_arguments(parser)
     parser.add_argument("--train-days", type=int,
                         help="days used for fitting; the later days are predicted (default: "
                              "three quarters of --days, rounded down)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.set_defaults(run=run)
+    quiet = parser.add_argument("--quiet", dest="no_progress", action="store_true",
+                                help="no progress bars")
+    _options.alias(parser, quiet, "--no-progress")
+    parser.set_defaults(run=_checked_run)
+
+
+def _checked_run(args) -> int:
+    _options.require(*_options.progress_bars(args.no_progress))
+    return run(args)
 
 
 def run(args) -> int:

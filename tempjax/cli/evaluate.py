@@ -1,25 +1,25 @@
 """tempjax evaluate: the seasonal experiment on a GRIEF-layout data set, written as a report."""
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
-from ..datasets.grief import DAY, load_grief
-from ..evaluation import grid, protocols, report, seasonal
-from ..vision import DESCRIPTORS, DETECTORS, FeatureCache, FeatureSettings
+from . import _options
+from ._names import DESCRIPTORS, DETECTORS, LABELS, PROTOCOLS
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "evaluate", help="evaluate every model x strategy on seasonal images",
-        description="Match every session of a GRIEF-layout data set (images/SSLL.png, "
-                    "ground_truth/angles.txt) against one map session (or each in turn, see "
-                    "--protocol), fit every temporal model on the training sessions, and for each "
-                    "test session predict, select features, vote the heading with the selected "
-                    "features only and compare it with the ground truth; each configuration is "
-                    "tested against the unfiltered baseline on deviation and r_c/a (paired "
-                    "t-tests, Holm-corrected, bootstrap intervals). Writes results.csv, domination.csv, pairwise.csv, cases.csv, "
-                    "results.md and PNG figures to OUT (all or nothing).")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Match every session of a GRIEF-layout data set (images/SSLL.png, "
+        "ground_truth/angles.txt) against one map session (or each in turn, see --protocol), fit "
+        "every temporal model on the training sessions, and for each test session predict, "
+        "select features, vote the heading with the selected features only and compare it with "
+        "the ground truth; each configuration is tested against the unfiltered baseline on "
+        "deviation and r_c/a (paired t-tests, Holm-corrected, bootstrap intervals). Writes "
+        "results.csv, domination.csv, pairwise.csv, cases.csv, results.md, deviation_cdf.png "
+        "and r_ca.png to OUT (all or nothing). Needs the 'plot' and 'stats' extras.")
+    parser.epilog = "example: tempjax evaluate ../shared/data/stromovka --out report"
     parser.add_argument("dataset", metavar="DATASET_DIR", help="folder with images/ and "
                         "ground_truth/")
     parser.add_argument("--out", required=True, metavar="OUT",
@@ -40,7 +40,7 @@ def register(commands) -> None:
     parser.add_argument("--upper", type=float, default=None, metavar="FRACTION",
                         help="use only the upper FRACTION of every image (BearNav: 0.5; default: "
                              "the whole image)")
-    parser.add_argument("--protocol", choices=protocols.PROTOCOLS, default="map-session",
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="map-session",
                         help="map-session: one map session, its traversals split once by time; "
                              "all-pairs: every session in turn is the map, with that split; "
                              "leave-one-out: every session in turn is the map and each of its "
@@ -55,7 +55,7 @@ def register(commands) -> None:
                              "other sessions)")
     parser.add_argument("--test", default=None, metavar="C-D",
                         help="test sessions, e.g. 7-12 (default: the sessions after training)")
-    parser.add_argument("--labels", choices=seasonal.LABELS, default="truth",
+    parser.add_argument("--labels", choices=LABELS, default="truth",
                         help="how training matches are labelled: against the ground truth or "
                              "against each traversal's own vote (default: truth)")
     parser.add_argument("--models", default=None, metavar="LIST",
@@ -69,45 +69,47 @@ def register(commands) -> None:
                         help="ratio test of the matching (default: 0.8; BearNav 0.7)")
     parser.add_argument("--max-dy", type=float, default=50.0, metavar="PX",
                         help="drop matches whose vertical difference exceeds PX (default: 50)")
-    parser.add_argument("--tolerance", type=float, default=30.0, metavar="PX",
-                        help="a match is correct within PX of the true shift (default: 30)")
+    _options.add_pixels(parser, "tolerance", 30.0, "a match is correct within PX of the true "
+                                                   "shift", "--tolerance")
     parser.add_argument("--spacing", type=float, default=30.0, metavar="DAYS",
                         help="days between sessions, where the data set does not record "
                              "their times in session_times.txt (default: 30)")
     parser.add_argument("--alpha", type=float, default=0.05,
                         help="significance level of the paired t-tests (default: 0.05)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="random seed of the Monte-Carlo strategy (default: 0)")
-    parser.add_argument("--cache", default=None, metavar="DIR",
-                        help="feature cache (default: $TEMPJAX_CACHE or ~/.cache/tempjax)")
-    parser.add_argument("--no-cache", action="store_true", help="compute features afresh, "
-                        "write no cache")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    _options.add_seed(parser, "the Monte-Carlo strategy and the bootstrap intervals")
+    _options.add_cache(parser)
+    _options.add_quiet(parser)
     parser.set_defaults(run=run)
 
 
 def run(args) -> int:
+    from ..datasets.grief import DAY, load_grief
+    from ..evaluation import grid, report, seasonal
+    from ..vision import FeatureSettings
+
     started = time.perf_counter()
-    out = Path(args.out)
+    out = _options.check_folder(args.out)
     report.check_out(out)  # before the work, not after it
+    _options.require(("matplotlib", "the report's figures"), ("scipy", "the paired t-tests"),
+                     *_options.progress_bars(args.quiet))
+    cache = _options.feature_cache(args)
     dataset = load_grief(args.dataset, spacing=args.spacing * DAY)
     settings = FeatureSettings(args.detector, args.features, args.upper, args.descriptor,
                                args.upright, args.pairs).checked()
-    cache = False if args.no_cache else FeatureCache(args.cache)
     specs = seasonal.default_models(dataset)
     experiment = seasonal.seasonal_evaluation(
         dataset, map_session=args.map_session,
         train=None if args.train is None else seasonal.parse_sessions(args.train),
         test=None if args.test is None else seasonal.parse_sessions(args.test),
         settings=settings, cache=cache, ratio=args.ratio, max_dy=args.max_dy,
-        labels=args.labels, tolerance=args.tolerance,
+        labels=args.labels, tolerance=args.tolerance_px,
         model_specs=specs if args.models is None else grid.choose_models(specs, args.models),
         strategy_grid=(grid.THESIS_STRATEGIES if args.strategies is None
                        else grid.parse_strategies(args.strategies)),
         alpha=args.alpha, seed=args.seed, show_progress=not args.quiet, protocol=args.protocol)
     with report.staged_folder(out) as folder:
-        report.write_report(folder, experiment.result, experiment.summary,
-                            experiment.description())
+        written = report.write_report(folder, experiment.result, experiment.summary,
+                                      experiment.description())
     rows, labels = experiment.summary.rows, experiment.result.labels
     best = min(range(1, len(rows)), key=lambda i: rows[i]["mean_deviation"])
     print(f"{len(rows)} configurations x {len(experiment.result.sessions)} cases "
@@ -120,5 +122,5 @@ def run(args) -> int:
                   if rows[i][f"{key}_vs_baseline"] == "better"]
         print(f"significantly better than the baseline on {name} (Holm-corrected p < "
               f"{args.alpha:g}): " + (", ".join(better) or "none"))
-    print(f"wrote {out}/results.md, results.csv, domination.csv and the figures")
+    print(f"wrote {out}/: " + ", ".join(Path(path).name for path in written))
     return 0

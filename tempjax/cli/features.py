@@ -1,22 +1,20 @@
 """tempjax features: the feature benchmark of the GRIEF paper, and evolving GRIEF comparisons."""
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
-from .._optional import require
-from ..datasets.grief import load_grief
-from ..vision import DESCRIPTORS, DETECTORS, FeatureCache, FeatureSettings
+from . import _options
+from ._names import DESCRIPTORS, DETECTORS
 
 UPRIGHT = {"no": (False,), "yes": (True,), "both": (False, True)}
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "features", help="benchmark image features on seasonal pairs; evolve GRIEF comparisons",
-        description="The feature benchmark of the GRIEF paper on a GRIEF-layout data set "
-                    "(images/SSLL.png, ground_truth/angles.txt), and the evolution of a binary "
-                    "descriptor's comparisons on it.")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "The feature benchmark of the GRIEF paper on a GRIEF-layout data set (images/SSLL.png, "
+        "ground_truth/angles.txt), and the evolution of a binary descriptor's comparisons on it.")
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
 
     bench = actions.add_parser(
@@ -68,9 +66,9 @@ def register(commands) -> None:
                         help="table to start from (default: random BRIEF comparisons)")
     evolve.add_argument("--replace", type=int, default=10, metavar="K",
                         help="comparisons replaced per generation (default: 10)")
-    evolve.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    evolve.add_argument("--tolerance", type=float, default=30.0, metavar="PX",
-                        help="a match is correct within PX of the true shift (default: 30)")
+    _options.add_seed(evolve, "the comparisons drawn")
+    _options.add_pixels(evolve, "tolerance", 30.0, "a match is correct within PX of the true "
+                                                   "shift", "--tolerance")
     evolve.set_defaults(run=run_evolve)
 
 
@@ -90,14 +88,12 @@ def add_dataset_arguments(parser) -> None:
                         help="ratio test of the matching (default: 0.8, as evaluate)")
     parser.add_argument("--max-dy", type=float, default=50.0, metavar="PX",
                         help="drop matches whose vertical difference exceeds PX (default: 50)")
-    parser.add_argument("--cache", default=None, metavar="DIR",
-                        help="feature cache (default: $TEMPJAX_CACHE or ~/.cache/tempjax)")
-    parser.add_argument("--no-cache", action="store_true",
-                        help="compute features afresh, write no cache")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    _options.add_cache(parser)
+    _options.add_quiet(parser)
 
 
 def load_subset(args):
+    from ..datasets.grief import load_grief
     from ..evaluation.seasonal import parse_sessions
 
     dataset = load_grief(args.dataset)
@@ -122,7 +118,9 @@ def parse_list(name: str, text: str, choices=None, number=False) -> list:
     return items
 
 
-def front_ends(args, num_features: int) -> list[FeatureSettings]:
+def front_ends(args, num_features: int) -> list:
+    from ..vision import FeatureSettings
+
     detectors = parse_list("detector", args.detector, DETECTORS)
     descriptors = parse_list("descriptor", args.descriptor, ("own",) + DESCRIPTORS)
     chosen = []
@@ -146,13 +144,11 @@ def run_benchmark(args) -> int:
     if min(counts) <= 0:
         raise ValueError(f"--features must be positive, got {args.features!r}")
     settings = front_ends(args, max(counts))
-    out = None if args.out is None else Path(args.out)
-    if out is not None:
-        require("matplotlib", "the benchmark's figure")
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"--out {out}: exists and is not a folder")
+    out = None if args.out is None else _options.check_folder(args.out)
+    _options.require(*(() if out is None else (("matplotlib", "the benchmark's figure"),)),
+                     *_options.progress_bars(args.quiet))
+    cache = _options.feature_cache(args)
     dataset = load_subset(args)
-    cache = False if args.no_cache else FeatureCache(args.cache)
     result = benchmark.benchmark(dataset, settings, counts, ratio=args.ratio, max_dy=args.max_dy,
                                  error_px=args.error_px, cache=cache,
                                  show_progress=not args.quiet)
@@ -163,35 +159,39 @@ def run_benchmark(args) -> int:
     print(result.table())
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        result.write_csv(out / "benchmark.csv")
-        benchmark.plot_error_rates(result, out / "benchmark.png")
+        with _options.output_file(out / "benchmark.csv") as partial:
+            result.write_csv(partial)
+        with _options.output_file(out / "benchmark.png") as partial:
+            benchmark.plot_error_rates(result, partial)
         print(f"wrote {out}/benchmark.csv and {out}/benchmark.png")
     return 0
 
 
 def run_evolve(args) -> int:
     from ..features import evolve, pairs
+    from ..vision import FeatureSettings
 
     started = time.perf_counter()
-    require("matplotlib", "the fitness figure")
-    out = Path(args.out)
-    if out.suffix != ".npz":
-        raise ValueError(f"--out {out}: the table is written as .npz")
+    out = _options.check_file(args.out, suffixes=(".npz",))
+    figure = _options.check_file(out.with_suffix(".png"))
+    _options.require(("matplotlib", "the fitness figure"), *_options.progress_bars(args.quiet))
     start = None if args.start is None else pairs.load_table(args.start)
-    dataset = load_subset(args)
     settings = FeatureSettings(args.detector, args.features, args.upper, "brief").checked()
-    cache = False if args.no_cache else FeatureCache(args.cache)
+    cache = _options.feature_cache(args)
+    dataset = load_subset(args)
     training = evolve.training_set(dataset, settings, cache=cache, show_progress=not args.quiet)
     table = start if start is not None else pairs.random_table(args.bits, seed=args.seed)
     result = evolve.evolve(training, args.generations, table, replace=args.replace,
                            seed=args.seed, ratio=args.ratio, max_dy=args.max_dy,
-                           tolerance=args.tolerance, show_progress=not args.quiet)
-    result.table.save(out)
-    evolve.plot_fitness(result, out.with_suffix(".png"))
+                           tolerance=args.tolerance_px, show_progress=not args.quiet)
+    with _options.output_file(out) as partial:
+        result.table.save(partial)
+    with _options.output_file(figure) as partial:
+        evolve.plot_fitness(result, partial)
     first, last = result.fitness[0], result.fitness[-1]
     print(f"{args.generations} generations on {last.cases} cases in "
           f"{time.perf_counter() - started:.0f} s, {int(result.accepted.sum())} kept: training "
           f"error {first.error_rate:.1f}% -> {last.error_rate:.1f}%, mean rating "
           f"{first.rating:.2f} -> {last.rating:.2f}")
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    print(f"wrote {out} and {figure}")
     return 0

@@ -1,24 +1,24 @@
 """tempjax import-bag: recorded ROS bags as a GRIEF-layout data set or BearNav local maps."""
 from __future__ import annotations
 
+import argparse
 import time
 
-from ..vision import DETECTORS, FeatureSettings
+from . import _options
+from ._names import DETECTORS
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "import-bag", help="turn recorded ROS bags of one route into a data set or local maps",
-        description="Read the camera images of ROS 1 (.bag) or ROS 2 (sqlite3 or MCAP folder) "
-                    "bags and place one every --spacing metres of travelled distance (from an "
-                    "odometry or a distance topic). Every bag is one session, numbered in the "
-                    "order of recording. --format traversals writes images/SSLL.png and "
-                    "session_times.txt (the layout `tempjax evaluate` reads); --format "
-                    "local-maps writes BearNav local maps SS_<distance>.yaml. Both write "
-                    "bag_import.json. All or nothing: a bag that cannot be read leaves OUT as it "
-                    "was.",
-        epilog="example: tempjax import-bag monday.bag friday.bag --images /camera/image_raw "
-               "--odometry /odom --spacing 2 --out park")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Read the camera images of ROS 1 (.bag) or ROS 2 (sqlite3 or MCAP folder) bags and "
+        "place one every --spacing metres of travelled distance (from an odometry or a distance"
+        " topic). Every bag is one session, numbered in the order of recording. --format "
+        "traversals writes images/SSLL.png and session_times.txt (the layout `tempjax evaluate`"
+        " reads); --format local-maps writes BearNav local maps SS_<distance>.yaml. Both write "
+        "bag_import.json. All or nothing: a bag that cannot be read leaves OUT as it was. Needs"
+        " the 'ros' extra.")
+    parser.epilog = ("example: tempjax import-bag monday.bag friday.bag --images "
+                     "/camera/image_raw --odometry /odom --spacing 2 --out park")
     parser.add_argument("bags", nargs="+", metavar="BAG",
                         help="ROS 1 .bag file or ROS 2 bag folder; one session each")
     parser.add_argument("--images", required=True, metavar="TOPIC",
@@ -45,14 +45,16 @@ def register(commands) -> None:
                         help="local-maps only: features per map, at most (default: 2000)")
     parser.add_argument("--upper", type=float, default=None, metavar="FRACTION",
                         help="local-maps only: detect in the upper FRACTION of the image")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    _options.add_quiet(parser)
     parser.set_defaults(run=run)
 
 
 def run(args) -> int:
     from ..ros import bag
+    from ..vision import FeatureSettings
 
-    bag.require_rosbags()
+    _options.check_folder(args.out)
+    _options.require(("rosbags", "reading ROS bags"), *_options.progress_bars(args.quiet))
     started = time.perf_counter()
     sessions = bag.import_bags(
         args.bags, args.out, images=args.images, spacing=args.spacing, odometry=args.odometry,

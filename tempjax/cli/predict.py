@@ -10,20 +10,21 @@ from pathlib import Path
 import numpy as np
 
 from .._time import parse_time
+from . import _options
+from ._names import MODELS
 
 _PREFIX = "param_"
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "predict", help="score every feature of a history at given times",
-        description="Fit a temporal model on HISTORY (a History .npz written by History.save, or "
-                    "a BearNav history .txt) and write the score of every feature at every --at "
-                    "time. HISTORY may also be a history store (tempjax store import; a .zarr "
-                    "folder or URL): it is then scored block by block on a Dask cluster into "
-                    "--out SCORES.zarr (needs the 'scale' extra).",
-        epilog="example: tempjax predict history.npz --model fremen --order 2 "
-               "--at 2024-05-01T08:00 --at 1714600000 --out scores.csv")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Fit a temporal model on HISTORY (a History .npz written by History.save, or a BearNav "
+        "history .txt) and write the score of every feature at every --at time. HISTORY may "
+        "also be a history store (tempjax store import; a .zarr folder or URL): it is then "
+        "scored block by block on a Dask cluster into --out SCORES.zarr (needs the 'scale' "
+        "extra).")
+    parser.epilog = ("example: tempjax predict history.npz --model fremen --order 2 "
+                     "--at 2024-05-01T08:00 --at 1714600000 --out scores.csv")
     parser.add_argument("history", metavar="HISTORY",
                         help="history file (.npz or .txt) or history store (.zarr)")
     add_model_arguments(parser)
@@ -45,19 +46,22 @@ def register(commands) -> None:
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """--model and the options every registered model declares (shared by the commands that
-    build a model); an option several models declare appears once."""
-    from ..models import registry
-
-    parser.add_argument("--model", default="fremen", choices=registry.names(),
+    build a model); an option several models declare appears once. The values are read when the
+    command runs, as the chosen model declares (`model_from_args`)."""
+    table = model_options(getattr(parser, "help_only", False))
+    parser.add_argument("--model", default="fremen", choices=list(table),
                         help="temporal model (default: fremen)")
     options = parser.add_argument_group(
-        "model parameters", "each applies to the models named; 'none' where a model takes it")
-    for name, users in _option_users(registry).items():
-        described = "; ".join(f"{spec.name}: {option.help} (default "
-                              f"{registry.parameters(spec.name)[name]!r})"
-                              for spec, option in users)
-        options.add_argument(_flag(name), dest=_PREFIX + name, default=argparse.SUPPRESS,
-                             metavar="VALUE", help=described.replace("%", "%%"))
+        "model parameters", "each applies to the models named; 'none' where a model takes it; "
+                            "booleans: true/false, yes/no, on/off or 1/0")
+    for name, users in _option_users(table).items():
+        described = "; ".join(f"{model}: {about} (default {default})"
+                              for model, about, default in users)
+        action = options.add_argument(_flag(name), dest=_PREFIX + name,
+                                      default=argparse.SUPPRESS, metavar="VALUE",
+                                      help=described.replace("%", "%%"))
+        if _flag(name) != _old_flag(name):
+            _options.alias(options, action, _old_flag(name))
 
 
 def model_from_args(args):
@@ -86,16 +90,23 @@ def model_from_args(args):
 def run(args) -> int:
     import tempjax as tj
 
+    store = _is_store(args.history)
+    if store:
+        _check_store_out(args.out)
+        _options.require(*_STORE_NEEDS)
+    elif args.out is not None:
+        _options.check_file(args.out, suffixes=(".npz", ".csv"))
     model = model_from_args(args)
     times = np.array([parse_time(text) for text in args.at], np.float64)
-    if _is_store(args.history):
+    if store:
         return _run_store(args, model, times)
     history = read_history_file(Path(args.history))
     scores = np.asarray(model.predict(tj.fit(model, history), times))
     if args.out is None:
         _write_csv(sys.stdout, scores, args.at, history.ids)
     else:
-        _write(Path(args.out), scores, times, args.at, history.ids, model)
+        with _options.output_file(args.out) as partial:
+            _write(partial, scores, times, args.at, history.ids, model)
     target = args.out or "standard output"
     print(f"scored {scores.shape[0]} features at {len(times)} time(s) with {args.model} "
           f"-> {target}", file=sys.stderr)
@@ -108,15 +119,22 @@ def _is_store(text: str) -> bool:
             or (Path(text) / "zarr.json").exists())
 
 
-def _run_store(args, model, times) -> int:
-    from .._optional import require
+_STORE_NEEDS = (("zarr", "a history store"), ("distributed", "scoring a history store"))
 
-    distributed = require("distributed", "scoring a history store")
+
+def _check_store_out(out) -> None:
+    if out is None or not out.rstrip("/").endswith(".zarr"):
+        raise ValueError(f"--out {out}: scores of a history store go to a SCORES.zarr store")
+    if "://" not in out:
+        _options.check_folder(out)
+
+
+def _run_store(args, model, times) -> int:
+    import distributed
+
     from .. import distributed as scoring
     from .. import store
 
-    if args.out is None or not args.out.rstrip("/").endswith(".zarr"):
-        raise ValueError(f"--out {args.out}: scores of a history store go to a SCORES.zarr store")
     route = store.open(args.history).route(args.route)
     client = None
     if args.scheduler is not None:
@@ -137,16 +155,34 @@ def _run_store(args, model, times) -> int:
     return 0
 
 
-def _option_users(registry) -> dict:
-    """{option name: [(spec, option), ...]} over every registered model."""
+def model_options(help_only: bool = False) -> dict:
+    """{model: ((parameter, help, repr of its default), ...)} of every registered model; for a
+    parser that only shows --help, the registry's copy in `_names` (which loads no JAX)."""
+    if help_only:
+        return MODELS
+    from ..models import registry
+
+    return {spec.name: tuple((option.name, option.help,
+                              repr(registry.parameters(spec.name)[option.name]))
+                             for option in spec.options) for spec in registry.specs()}
+
+
+def _option_users(table: dict) -> dict:
+    """{option name: [(model, help, default), ...]} over every model of `table`."""
     users: dict[str, list] = {}
-    for spec in registry.specs():
-        for option in spec.options:
-            users.setdefault(option.name, []).append((spec, option))
+    for model, options in table.items():
+        for name, about, default in options:
+            users.setdefault(name, []).append((model, about, default))
     return users
 
 
 def _flag(name: str) -> str:
+    """A parameter's option: lower case, dashes (P_M -> --p-m)."""
+    return "--" + name.lower().replace("_", "-")
+
+
+def _old_flag(name: str) -> str:
+    # The spelling before options were lower case (P_M -> --P-M), kept as an alias.
     return "--" + name.replace("_", "-")
 
 

@@ -1,7 +1,9 @@
 """tempjax ros: the live ROS 1 nodes (the temporal map preprocessor, a standalone navigator)."""
 from __future__ import annotations
 
-from ..models.registry import flag
+import argparse
+
+from . import _options
 
 _COMMON = (
     ("folder", None, "folder of the local maps <prefix>_<distance>.yaml"),
@@ -29,17 +31,16 @@ _NAVIGATOR = (
     ("max_dy", 50.0, "drop matches whose vertical difference exceeds this (px)"),
     ("view_descriptors", False, "send the view's descriptors in /navigationInfo too"),
 )
-_TYPES = {"stc_model_param": float, "stc_strategy_param": float, "time": float, "seed": int,
-          "gain": float, "view_descriptors": flag, "features": int, "upper": float, "ratio": float, "max_dy": float}
+_TYPES = {"stc_model_param": float, "stc_strategy_param": float, "time": float,
+          "seed": _options.seed, "gain": float, "view_descriptors": _options.boolean,
+          "features": int, "upper": float, "ratio": float, "max_dy": float}
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "ros", help="run a live ROS 1 node beside a teach-and-repeat navigator",
-        description="ROS 1 nodes (rospy; Debian: python3-rospy ros-core). Every option is also "
-                    "a private ROS parameter of the same name (~folder, ~stc_model_type, ...), "
-                    "which wins where set. ROS remappings (topic:=other) and _param:=value "
-                    "arguments are passed to rospy.")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "ROS 1 nodes (rospy; Debian: python3-rospy ros-core). Every option is also a private "
+        "ROS parameter of the same name (~folder, ~stc_model_type, ...), which wins where set. "
+        "ROS remappings (topic:=other) and _param:=value arguments are passed to rospy.")
     kinds = parser.add_subparsers(dest="kind", metavar="NODE", required=True)
     helps = {"preprocessor": "the temporal map preprocessor (a drop-in for stroll_bearnav's "
                              "map_preprocessor): /distance -> /localMap, learns from "

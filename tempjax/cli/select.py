@@ -1,6 +1,7 @@
 """tempjax select: the temporally local maps of a history at a time (which features to match)."""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -8,18 +9,17 @@ from pathlib import Path
 import numpy as np
 
 from .._time import parse_time
+from . import _options
 from .predict import add_model_arguments, model_from_args, read_history_file
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "select", help="select the features worth matching at a time",
-        description="Fit a temporal model on HISTORY (a History .npz or a BearNav history .txt), "
-                    "score every feature at TIME and select the features to match with a "
-                    "strategy, inside every local map (map layout) or over all features (event "
-                    "layout).",
-        epilog="example: tempjax select history.npz --model fremen --order 2 "
-               "--strategy n_best:500 --at 2024-05-01T08:00 --out selected.npz")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Fit a temporal model on HISTORY (a History .npz or a BearNav history .txt), score "
+        "every feature at TIME and select the features to match with a strategy, inside every "
+        "local map (map layout) or over all features (event layout).")
+    parser.epilog = ("example: tempjax select history.npz --model fremen --order 2 "
+                     "--strategy n_best:500 --at 2024-05-01T08:00 --out selected.npz")
     parser.add_argument("history", metavar="HISTORY", help="history file (.npz or .txt)")
     add_model_arguments(parser)
     parser.add_argument("--strategy", required=True, metavar="STRATEGY",
@@ -32,8 +32,7 @@ def register(commands) -> None:
     parser.add_argument("--at", required=True, metavar="TIME",
                         help="time of the traversal: unix seconds or an ISO 8601 date (UTC unless "
                              "it says otherwise)")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="random seed of monte_carlo (default: 0)")
+    _options.add_seed(parser, "monte_carlo")
     parser.add_argument("--out", required=True, metavar="FILE",
                         help="selected.npz: selected [F] bool, scores [F], feature_map [F] (map "
                              "layout), ids [F] (where known), time, model, params, strategy")
@@ -45,9 +44,7 @@ def run(args) -> int:
 
     import tempjax as tj
 
-    out = Path(args.out)
-    if out.suffix != ".npz":
-        raise ValueError(f"--out {out}: the file must end in .npz")
+    out = _options.check_file(args.out, suffixes=(".npz",))
     strategy = tj.strategies.parse(args.strategy)
     model = model_from_args(args)
     history = read_history_file(Path(args.history))
@@ -73,7 +70,8 @@ def run(args) -> int:
         arrays["feature_map"] = groups
     if history.ids is not None:
         arrays["ids"] = history.ids
-    np.savez(out, **arrays)
+    with _options.output_file(out) as partial:
+        np.savez(partial, **arrays)
     where = (f"in {history.num_maps} local maps" if groups is not None
              else "over all features (event layout)")
     print(f"selected {int(selected.sum())} of {len(selected)} features {where} with "

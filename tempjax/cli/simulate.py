@@ -2,24 +2,22 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 
-import numpy as np
-
-from .._time import parse_time
-from ..datasets.simulate import BEHAVIOURS, START, SimulatedRoute, simulate_route
-from ..io import write_history
+from . import _options
+from ._names import ROUTE_DEFAULTS
 
 
-def register(commands) -> None:
-    parser = commands.add_parser(
-        "simulate", help="write a synthetic route with ground truth",
-        description="Simulate a teach-and-repeat route (local maps, features that are stable, "
-                    "daily-periodic, vanishing, appearing or noisy, traversals over weeks, match "
-                    "shifts) and write its History (.npz, tempjax.History.load) and its ground "
-                    "truth (beside it, .truth.npz: behaviours, true shifts, match dx, true match "
-                    "probabilities; tempjax.datasets.SimulatedRoute.load reads both).")
-    parser.add_argument("out", help="History file to write (.npz)")
+def register(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Simulate a teach-and-repeat route (local maps, features that are stable, "
+        "daily-periodic, vanishing, appearing or noisy, traversals over weeks, match shifts) and "
+        "write its History (--out, .npz, tempjax.History.load) and its ground truth (beside it, "
+        ".truth.npz: behaviours, true shifts, match dx, true match probabilities; "
+        "tempjax.datasets.SimulatedRoute.load reads both).")
+    parser.epilog = "example: tempjax simulate --out route.npz --maps 20 --days 14"
+    out = parser.add_argument("--out", metavar="ROUTE.npz",
+                              help="History file to write (.npz); the truth goes beside it")
+    _options.add_out_positional(parser, out, "OUT")
     parser.add_argument("--text", metavar="FILE",
                         help="also write the history in the BearNav text format")
     add_route_arguments(parser)
@@ -29,34 +27,40 @@ def register(commands) -> None:
 def add_route_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that size and seed a simulated route (shared with `tempjax demo`); the defaults
     are those of `simulate_route`."""
-    defaults = {name: parameter.default
-                for name, parameter in inspect.signature(simulate_route).parameters.items()}
-    maps, features_per_map, days = (defaults[name] for name in ("num_maps", "features_per_map",
-                                                                "days"))
+    defaults = ROUTE_DEFAULTS
     group = parser.add_argument_group("simulated route")
-    group.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    group.add_argument("--maps", type=int, default=maps,
-                       help=f"number of local maps (default: {maps})")
-    group.add_argument("--features-per-map", type=int, default=features_per_map,
-                       help=f"features of each local map (default: {features_per_map})")
-    group.add_argument("--days", type=int, default=days,
-                       help=f"days of traversals (default: {days})")
+    _options.add_seed(group, "the route (and of everything else the command draws)")
+    group.add_argument("--maps", type=int, default=defaults["num_maps"],
+                       help=f"number of local maps (default: {defaults['num_maps']})")
+    group.add_argument("--features-per-map", type=int, default=defaults["features_per_map"],
+                       metavar="N", help="features of each local map (default: "
+                                         f"{defaults['features_per_map']})")
+    group.add_argument("--days", type=int, default=defaults["days"],
+                       help=f"days of traversals (default: {defaults['days']})")
     group.add_argument("--traversals-per-day", type=int, default=defaults["traversals_per_day"],
                        help="traversals each day, at varying hours (default: "
                             f"{defaults['traversals_per_day']})")
-    group.add_argument("--start", default=str(START),
+    group.add_argument("--start", default=str(defaults["start"]),
                        help="midnight of the first day: unix seconds or an ISO date "
                             "(default: 2024-04-01)")
 
 
-def route_from_args(args) -> SimulatedRoute:
+def route_from_args(args):
+    """The SimulatedRoute of `add_route_arguments`' options."""
+    from .._time import parse_time
+    from ..datasets.simulate import simulate_route
+
     return simulate_route(num_maps=args.maps, features_per_map=args.features_per_map,
                           days=args.days, traversals_per_day=args.traversals_per_day,
                           seed=args.seed, start=parse_time(args.start))
 
 
-def describe(route: SimulatedRoute) -> str:
+def describe(route) -> str:
     """A few lines on the size of the route and what its features do."""
+    import numpy as np
+
+    from ..datasets.simulate import BEHAVIOURS
+
     history = route.history
     states = history.states[history.mask]
     counts = np.bincount(route.behaviour, minlength=len(BEHAVIOURS))
@@ -68,11 +72,23 @@ def describe(route: SimulatedRoute) -> str:
 
 
 def run(args) -> int:
+    from ..datasets.simulate import truth_path
+    from ..io import write_history
+
+    out = _options.check_file(_options.out_from_args(args, "tempjax simulate", "OUT"),
+                              suffixes=(".npz",))
+    truth = truth_path(out)
+    _options.check_file(truth, "--out")
+    if args.text is not None:
+        _options.check_file(args.text, "--text")
     route = route_from_args(args)
-    truth = route.save(args.out)
+    with _options.output_file(out) as partial, \
+            _options.output_file(truth, partial=truth_path(partial)):
+        route.save(partial)
     print(describe(route))
-    print(f"wrote {args.out} (History) and {truth} (ground truth)")
+    print(f"wrote {out} (History) and {truth} (ground truth)")
     if args.text:
-        write_history(route.history, args.text)
+        with _options.output_file(args.text) as partial:
+            write_history(route.history, partial)
         print(f"wrote {args.text} (BearNav history text)")
     return 0

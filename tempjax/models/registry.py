@@ -232,12 +232,13 @@ def number_or_numbers(text: str):
 
 
 def flag(text: str) -> bool:
+    """true/false, yes/no, on/off or 1/0, in any case."""
     value = text.strip().lower()
-    if value in ("true", "yes", "1"):
+    if value in ("true", "yes", "on", "1"):
         return True
-    if value in ("false", "no", "0"):
+    if value in ("false", "no", "off", "0"):
         return False
-    raise ValueError("expected true or false")
+    raise ValueError("expected true/false, yes/no, on/off or 1/0")
 
 
 def or_none(parse: Callable[[str], Any]) -> Callable[[str], Any]:
