@@ -26,9 +26,10 @@ from tempjax.io.bearnav import read_history, write_history
 from tempjax.models import fremen, sliding_average, time_histogram
 from tempjax.vision import ImageFeatures
 
-# Bounded and reproducible: every fuzzing test runs the same few dozen examples (a few seconds in
-# all; raise max_examples locally to search further).
-FUZZ = settings(max_examples=25, deadline=None, database=None, derandomize=True,
+# Bounded and reproducible: every fuzzing test runs the same 100 examples (about a second each;
+# raise max_examples and drop derandomize locally to search further). The time is bounded by the
+# number of examples, not by a per-example deadline, which a loaded machine would miss.
+FUZZ = settings(max_examples=100, deadline=None, database=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
                                        HealthCheck.too_slow])
 
