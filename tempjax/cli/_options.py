@@ -170,10 +170,11 @@ def _check_writable(folder: Path, option: str, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def output_file(path, partial=None):
+def output_file(path, partial=None, names_errors: bool = True):
     """A name beside `path` to write to (`partial`, default .NAME.partial-PID.SUFFIX), renamed to
     `path` when the block succeeds and removed when it fails: a full disk or an interruption
-    leaves `path` as it was. An OSError that names no file (a failed write) is given `path`."""
+    leaves `path` as it was. An OSError that names no file (a failed write) is given `path`
+    (with names_errors; else left to an enclosing output_file, for a file written with it)."""
     path = Path(path)
     partial = Path(partial) if partial is not None else path.with_name(
         f".{path.stem}.partial-{os.getpid()}{path.suffix}")
@@ -183,7 +184,8 @@ def output_file(path, partial=None):
     except BaseException as error:
         with contextlib.suppress(OSError):
             partial.unlink()
-        if isinstance(error, OSError) and error.filename in (None, str(partial)):
+        if names_errors and isinstance(error, OSError) and error.filename in (None,
+                                                                             str(partial)):
             raise OSError(error.errno, error.strerror or str(error), str(path)) from None
         raise
 

@@ -82,8 +82,9 @@ def run(args) -> int:
     if args.text is not None:
         _options.check_file(args.text, "--text")
     route = route_from_args(args)
+    # Both files or neither; a failed write names --out.
     with _options.output_file(out) as partial, \
-            _options.output_file(truth, partial=truth_path(partial)):
+            _options.output_file(truth, partial=truth_path(partial), names_errors=False):
         route.save(partial)
     print(describe(route))
     print(f"wrote {out} (History) and {truth} (ground truth)")
