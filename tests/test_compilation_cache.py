@@ -9,10 +9,14 @@ import textwrap
 import pytest
 
 # A first fit and predict, reporting the compilations it asked for and those the cache served
-# (JAX's monitoring events), the cache folder tempjax chose, and the scores.
+# (JAX's monitoring events), the cache folder tempjax chose, and the scores. JAX is loaded first,
+# so that tempjax finds it loaded (TEMPJAX_FIRST: after tempjax, which then sets its options
+# through JAX's environment variables).
 FIT_AND_PREDICT = textwrap.dedent("""
-    import collections, json, sys, warnings
+    import collections, json, os, sys, warnings
     warnings.simplefilter("always")
+    if os.environ.get("TEMPJAX_FIRST"):
+        import tempjax
     import jax
     events = collections.Counter()
     jax.monitoring.register_event_listener(lambda event, *args, **kwargs: events.update([event]))
@@ -50,14 +54,16 @@ def entries(folder):
     return sorted(path for path in folder.iterdir() if path.is_file())
 
 
-def test_a_second_process_compiles_nothing(cache):
-    first = run(FIT_AND_PREDICT, cache)
+@pytest.mark.parametrize("first", ["jax", "tempjax"])
+def test_a_second_process_compiles_nothing(cache, first):
+    environment = {"TEMPJAX_FIRST": "1"} if first == "tempjax" else {}
+    first = run(FIT_AND_PREDICT, cache, **environment)
     folder = cache / "tempjax" / "xla"
     assert first["folder"] == str(folder)
     assert first["requests"] > 0 and first["warnings"] == []
     assert entries(folder), "no program was written to the cache"
     assert oct(folder.stat().st_mode & 0o777) == oct(0o700)
-    second = run(FIT_AND_PREDICT, cache)
+    second = run(FIT_AND_PREDICT, cache, **environment)
     assert second["requests"] == first["requests"]
     assert second["hits"] == second["requests"], second
     assert second["scores"] == first["scores"]
