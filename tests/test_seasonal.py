@@ -175,6 +175,10 @@ def test_evaluate_command(folder, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "4 configurations x 4 cases" in printed and "baseline (static all)" in printed
     assert (out / "results.md").is_file() and (out / "r_ca.png").is_file()
+    # The closing line names every file written.
+    wrote = printed.splitlines()[-1]
+    assert wrote.startswith(f"wrote {out}/: ")
+    assert sorted(wrote.split(": ", 1)[1].split(", ")) == sorted(p.name for p in out.iterdir())
     text = (out / "results.md").read_text()
     assert "- map session: 2" in text and "- test sessions: 5, 6" in text
 
