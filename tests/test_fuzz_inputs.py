@@ -306,6 +306,15 @@ def test_a_byte_order_mark_is_not_part_of_the_first_id(tmp_path):
     assert list(read_history(path).ids) == ["first", "second"]
 
 
+def test_a_first_id_beginning_with_a_byte_order_mark_is_not_written(tmp_path):
+    path = tmp_path / "history.txt"
+    path.write_bytes(b"\n\xef\xbb\xbffirst 1 2 3 4 5 0 10 1\n")  # not the file's first line: an id
+    history = read_history(path)
+    assert list(history.ids) == ["\ufefffirst"]
+    with pytest.raises(ValueError, match=r"history.ids\[0\] = '\\ufefffirst' begins with U\+FEFF"):
+        write_history(history, tmp_path / "again.txt")
+
+
 def test_a_time_of_1e300_next_to_0_is_refused_with_its_line(tmp_path):
     path = tmp_path / "history.txt"
     path.write_text("a 1 2 3 4 5 0 0 1\nb 1 2 3 4 5 0 1e300 1\n")
@@ -364,6 +373,36 @@ def test_local_map_descriptors_float32_holds_are_read_exactly(tmp_path):
     path.write_text(local_map_text(dt="d", data="[ 0.5 ]"))
     local_map = read_local_map(path)
     assert local_map.descriptors.dtype == np.float32 and local_map.descriptors.tolist() == [[0.5]]
+
+
+def one_feature(keypoints=(1.0, 2.0, 3.0, 4.0, 5.0, 0.0), descriptors=np.ones((1, 32), np.uint8)):
+    return ImageFeatures(np.array([keypoints]), descriptors)
+
+
+@pytest.mark.parametrize("call, error, match", [
+    (lambda p: write_local_map(p, one_feature((1.0, 2.0, 3.0, 4.0, 5.0, 1e300))), ValueError,
+     r"features.keypoints\[0, 5\] = 1e\+300 is not an integer int32 holds"),
+    (lambda p: write_local_map(p, one_feature((1.0, 2.0, 3.0, 4.0, 5.0, np.nan))), ValueError,
+     r"features: keypoints are not all finite"),
+    (lambda p: write_local_map(p, one_feature(), class_id=[2**40]), ValueError,
+     r"class_id\[0\] = 1099511627776 is not an integer int32 holds"),
+    (lambda p: write_local_map(p, one_feature(), ratings=[np.inf]), ValueError,
+     r"ratings\[0\] = inf is not finite"),
+    (lambda p: write_local_map(p, one_feature(descriptors=np.array([["a"]]))), ValueError,
+     r"features: descriptors are <U1"),
+    (lambda p: write_local_map(p, one_feature(), image=np.array([[None]])), TypeError,
+     r"image must be numeric"),
+    (lambda p: write_local_map(p.parent / "absent" / p.name, one_feature()), ValueError,
+     r"absent/map_0.yaml: cannot be written \(there is no folder"),
+    (lambda p: write_local_map(p.parent, one_feature()), ValueError, r"cannot be written"),
+    (lambda p: tj.datasets.write_path_profile(p, np.full((1, 4), np.nan)), ValueError,
+     r"profile\[0, 0\] = nan is not finite"),
+])
+def test_local_map_writers_refuse_what_the_file_cannot_hold(tmp_path, call, error, match):
+    path = tmp_path / "map_0.yaml"
+    with pytest.raises(error, match=match):
+        call(path)
+    assert not path.exists() and not list(tmp_path.glob("*partial*"))
 
 
 # -- Perpetua presence sequences: damaged files and arrays name the file --------------------------

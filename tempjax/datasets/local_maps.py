@@ -11,6 +11,7 @@ class_id]` sequence per keypoint (OpenCV >= 3), or one flat sequence of 7 number
 """
 from __future__ import annotations
 
+import contextlib
 import re
 from pathlib import Path
 from typing import NamedTuple
@@ -99,7 +100,7 @@ def read_local_map(path) -> LocalMap:
         value = float(keypoints[row, column])
         raise ValueError(f"{path}: Keypoints[{row}][{column}] = {value!r} is not finite")
     class_id = keypoints[:, 6]
-    bad = (class_id != np.round(class_id)) | (np.abs(class_id) > np.iinfo(np.int32).max)
+    bad = _not_int32(class_id)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise ValueError(f"{path}: Keypoints[{row}][6] = {float(class_id[row])!r} is not a "
@@ -213,20 +214,33 @@ def _mat(path: Path, node, key: str) -> np.ndarray | None:
 
 def write_local_map(path, features: ImageFeatures, image=None, ratings=None,
                     class_id=None) -> None:
-    """Write a local map as BearNav reads it (keypoints one sequence each, as OpenCV >= 3 writes)."""
+    """Write a local map as BearNav reads it (keypoints one sequence each, as OpenCV >= 3 writes).
+
+    features: keypoints [N, 6] (octave an integer), descriptors [N, D] uint8 or float32; ratings
+    [N] and class_id [N] integers, optional. What the file cannot hold, or a path that cannot be
+    written, is a ValueError (TypeError for arrays that are not numbers)."""
     path = Path(path)
-    keypoints = np.asarray(features.keypoints, np.float64)
+    keypoints = _checks.as_numeric("features.keypoints", features.keypoints).astype(np.float64)
+    problem = _checks.feature_arrays_problem(keypoints, features.descriptors,
+                                             keypoint_width=_KEYPOINT_WIDTH - 1)
+    if problem is not None:
+        raise ValueError(f"features: {problem}")
     count = len(keypoints)
-    class_id = np.full(count, -1) if class_id is None else np.asarray(class_id)
+    _check_int32("features.keypoints", keypoints[:, 5], column=5)  # the octave
+    if class_id is None:
+        class_id = np.full(count, -1)
+    else:
+        class_id = _checks.as_numeric("class_id", class_id, ndim=1)
+        _checks.check_same("len(class_id)", len(class_id), "the number of features", count)
+        _check_int32("class_id", class_id)
     if ratings is not None:
-        ratings = np.asarray(ratings, np.float64).reshape(-1)
+        ratings = _checks.as_numeric("ratings", ratings).astype(np.float64).reshape(-1)
         if len(ratings) != count:
             raise ValueError(f"ratings has {len(ratings)} entries but there are {count} features")
-    temporary = path.with_name(path.name + ".partial.yaml")
-    storage = cv2.FileStorage(str(temporary), cv2.FILE_STORAGE_WRITE)
-    try:
+        _checks.check_finite("ratings", ratings)
+    with _written(path) as storage:
         if image is not None:
-            storage.write("Image", np.asarray(image))
+            storage.write("Image", _checks.as_numeric("image", image))
         storage.startWriteStruct("Keypoints", cv2.FILE_NODE_SEQ)
         for row, label in zip(keypoints, class_id):
             storage.startWriteStruct("", cv2.FILE_NODE_SEQ | cv2.FILE_NODE_FLOW)
@@ -239,9 +253,48 @@ def write_local_map(path, features: ImageFeatures, image=None, ratings=None,
         storage.write("Descriptors", np.asarray(features.descriptors))
         if ratings is not None:
             _write_sequence(storage, "Ratings", ratings)
+
+
+def _check_int32(name: str, values: np.ndarray, column: int | None = None) -> None:
+    """Raise naming the first of `values` (column `column` of `name`, where given) that is not
+    an integer int32 holds (the file's integers, and OpenCV's)."""
+    bad = _not_int32(values)
+    if bad.any():
+        index = int(np.flatnonzero(bad)[0])
+        where = f"[{index}]" if column is None else f"[{index}, {column}]"
+        raise ValueError(f"{name}{where} = {values[index].item()!r} is not an integer int32 "
+                         "holds")
+
+
+def _not_int32(values: np.ndarray) -> np.ndarray:
+    values = np.asarray(values, np.float64)
+    info = np.iinfo(np.int32)
+    return (values != np.round(values)) | (values < info.min) | (values > info.max)
+
+
+@contextlib.contextmanager
+def _written(path: Path):
+    """An OpenCV FileStorage writing beside `path`, renamed to it when the block succeeds (a
+    reader never sees half a file); OpenCV's errors are ValueErrors naming `path`."""
+    if not path.parent.is_dir():
+        raise ValueError(f"{path}: cannot be written (there is no folder {path.parent})")
+    temporary = path.with_name(path.name + ".partial.yaml")
+    try:
+        storage = cv2.FileStorage(str(temporary), cv2.FILE_STORAGE_WRITE)
+    except cv2.error as error:
+        raise ValueError(f"{path}: cannot be written ({_reason(error)})") from None
+    if not storage.isOpened():
+        raise ValueError(f"{path}: cannot be written (is its folder there and writable?)")
+    try:
+        yield storage
+        storage.release()
+        temporary.replace(path)
+    except (cv2.error, OSError) as error:
+        reason = error.strerror if isinstance(error, OSError) else _reason(error)
+        raise ValueError(f"{path}: cannot be written ({reason})") from None
     finally:
         storage.release()
-    temporary.replace(path)
+        temporary.unlink(missing_ok=True)
 
 
 def read_path_profile(path) -> np.ndarray:
@@ -261,14 +314,12 @@ def read_path_profile(path) -> np.ndarray:
 
 def write_path_profile(path, profile) -> None:
     """Write a path profile [K, 4] (distance, forward, angular, flipper)."""
-    profile = np.asarray(profile, np.float64)
+    profile = _checks.as_numeric("profile", profile).astype(np.float64)
     if profile.ndim != 2 or profile.shape[1] != len(PATH_FIELDS):
         raise ValueError(f"profile must have shape (K, {len(PATH_FIELDS)}), got {profile.shape}")
-    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    try:
+    _checks.check_finite("profile", profile)
+    with _written(Path(path)) as storage:
         _write_sequence(storage, "Path", profile.reshape(-1))
-    finally:
-        storage.release()
 
 
 def _write_sequence(storage, key: str, values) -> None:

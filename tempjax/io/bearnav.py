@@ -103,6 +103,9 @@ def write_history(history: History, path) -> None:
         if not feature_id or any(c.isspace() for c in feature_id):
             raise ValueError(f"history.ids[{index}] = {feature_id!r} is empty or contains "
                              "whitespace, which the text format cannot hold")
+    if len(ids) and str(ids[0]).startswith("\ufeff"):  # read as a byte-order mark
+        raise ValueError(f"history.ids[0] = {str(ids[0])!r} begins with U+FEFF, which a reader "
+                         "takes for a byte-order mark at the start of the file")
     keypoints = (history.keypoints if history.keypoints is not None
                  else np.zeros((history.num_features, len(KEYPOINT_FIELDS))))
     times, mask, states = history.times, history.mask, history.states
