@@ -86,6 +86,10 @@ def as_mask(name: str, value, shape: tuple) -> np.ndarray:
 def as_indices(name: str, value, upper: int) -> np.ndarray:
     """Integer indices in [0, upper) as int32."""
     array = as_numeric(name, value, ndim=1)
+    # Integer ids within the bounds (the common case) cost a minimum and a maximum, no copies.
+    if np.issubdtype(array.dtype, np.integer) and (
+            array.size == 0 or (int(array.min()) >= 0 and int(array.max()) < upper)):
+        return array.astype(np.int32, copy=False)
     if np.issubdtype(array.dtype, np.floating):
         check_finite(name, array)
         fractional = array != np.round(array)
@@ -161,12 +165,14 @@ def is_concrete(*values) -> bool:
     return not any(isinstance(value, jax.core.Tracer) for value in values)
 
 
-def features_last(name: str, value, what: str = "features"):
+def features_last(name: str, value, what: str = "features", int32: bool = True):
     """`value` with at least one dimension (`what` last): a numpy array of numbers where
-    concrete (checked as `as_numeric`), else the traced array."""
+    concrete (checked as `as_float32_values`, integers as int32 or, without `int32`, as float32),
+    else the traced array."""
     if is_concrete(value):
-        # The kernels take floats as float32 and integers as int32: beyond, they would tie or wrap.
-        array = as_float32_values(name, value, int32=True)
+        # The kernels take floats as float32 and integers as int32 (or float32): beyond, they would
+        # tie or wrap.
+        array = as_float32_values(name, value, int32=int32)
     else:
         array = value
     if array.ndim == 0:
@@ -222,8 +228,11 @@ def group_ids(groups, shape: tuple, num_groups, *, batched: bool, of: str,
             num_groups = traced_count
         return array.astype(jnp.int32), max(num_groups, 1)
     if num_groups is None:
-        num_groups = int(array.max()) + 1 if array.size else 1
-    checked = as_indices("groups", array.reshape(-1), max(num_groups, 1))
+        # Checked first: the largest id sets the number of maps, which must be allocatable.
+        checked = as_indices("groups", array.reshape(-1), MAX_GROUPS)
+        num_groups = int(checked.max()) + 1 if checked.size else 1
+    else:
+        checked = as_indices("groups", array.reshape(-1), max(num_groups, 1))
     return checked.reshape(array.shape), max(num_groups, 1)
 
 
@@ -231,24 +240,38 @@ _FLOAT32_INTEGERS = 1 << 24  # every integer up to it is a float32 exactly
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
-def as_float32_values(name: str, value, int32: bool = False) -> np.ndarray:
+def as_float32_values(name: str, value, int32: bool = False,
+                      where: np.ndarray | None = None) -> np.ndarray:
     """Numbers (scores, times) that float32 holds, as a numpy array of the given dtype: integers
     beyond +-2**24 (which float32 would round), or with `int32` (for kernels that keep integers
     as int32) beyond int32's range (which would wrap), and finite floats beyond float32's
-    +-3.4e38 (which would become infinite and tie) are refused, naming the entry."""
+    +-3.4e38 (which would become infinite and tie) are refused, naming the entry (only entries
+    within `where`, a bool array of the same shape, where given)."""
     array = as_numeric(name, value)
     if array.dtype == np.bool_ or array.size == 0:
         return array
-    if np.issubdtype(array.dtype, np.integer) and int32:
-        bad = (array > np.iinfo(np.int32).max) | (array < np.iinfo(np.int32).min)
-        limit = "[-2**31, 2**31 - 1], the integers int32 holds"
-    elif np.issubdtype(array.dtype, np.integer):
-        bad = (array > _FLOAT32_INTEGERS) | (array < -_FLOAT32_INTEGERS)
-        limit = "+-2**24, the integers float32 holds exactly"
+    if np.issubdtype(array.dtype, np.integer):
+        low, high = ((np.iinfo(np.int32).min, np.iinfo(np.int32).max) if int32
+                     else (-_FLOAT32_INTEGERS, _FLOAT32_INTEGERS))
+        limit = ("[-2**31, 2**31 - 1], the integers int32 holds" if int32
+                 else "+-2**24, the integers float32 holds exactly")
+        if np.iinfo(array.dtype).min >= low and np.iinfo(array.dtype).max <= high:
+            return array  # int8, int16...: nothing beyond
+    elif array.dtype.itemsize <= 4:
+        return array  # float16 and float32 values are within float32's range
     else:
-        magnitude = np.abs(array.astype(np.float64))
+        low, high, limit = -_FLOAT32_MAX, _FLOAT32_MAX, "+-3.4e38, the range of float32"
+    # A minimum and a maximum, no temporaries; the entries are located only where they are beyond
+    # (or NaN or infinite, which the exact pass lets through).
+    if array.min() >= low and array.max() <= high:
+        return array
+    if np.issubdtype(array.dtype, np.integer):
+        bad = (array > high) | (array < low)
+    else:
+        magnitude = np.abs(array)
         bad = np.isfinite(magnitude) & (magnitude > _FLOAT32_MAX)
-        limit = "+-3.4e38, the range of float32"
+    if where is not None:
+        bad &= where
     if bad.any():
         flat = int(np.flatnonzero(bad)[0])
         raise ValueError(f"{name}{_index(flat, array.shape)} = {array.flat[flat].item()!r} is "

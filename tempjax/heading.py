@@ -60,28 +60,39 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
 
     dx: [..., K] px, one map per row, or [..., F] with `groups` [F] (int map ids; `num_groups`
     maps, default max + 1). mask: bool of the shape of `dx`, the entries that are matches
-    (default: all); dx may be anything (NaN) where masked out.
+    (default: all); dx may be anything (NaN) where masked out, and must be a finite number
+    float32 holds where not (integers up to +-2**24). Maps without matches (also K = 0) have
+    shift 0 and winner 0.
     """
     settings = VoteSettings(bins, bin_width, tolerance, min_inliers).checked()
-    traced = not _checks.is_concrete(dx, mask, groups)
     dx, mask = checked_matches(dx, mask)
-    rows = map_rows(dx.shape, groups, num_groups)
-    if traced:
-        return _vote_compiled(dx, mask, rows, settings)
+    if not _checks.is_concrete(dx, mask, groups):
+        return _vote_compiled(dx, mask, map_rows(dx.shape, groups, num_groups), settings)
+    group_array, maps = _checks.group_ids(groups, dx.shape, num_groups, batched=False,
+                                          of="matches")
     # Padded to shape buckets with masked-out matches (which change nothing) so that calls of
-    # similar size share one compilation.
+    # similar size share one compilation: one host copy, which a CPU device adopts.
     shape = dx.shape
     count, width = int(np.prod(shape[:-1], dtype=np.int64)), shape[-1]
     padded_shape = (_row_bucket(count), bucket(width))
-    padded_dx = padded_on_device(dx.reshape(count, width), padded_shape)
-    padded_mask = padded_on_device(mask.reshape(count, width), padded_shape)
-    padded_rows = rows if rows.groups is None else Rows(
-        jnp.pad(rows.groups, (0, padded_shape[1] - width)), rows.count)
-    result = _vote_compiled(padded_dx, padded_mask, padded_rows, settings)
-    per_map = rows.maps_shape(shape)
-    return Vote(result.shift[:count].reshape(per_map), result.winner[:count].reshape(per_map),
-                result.histogram[:count].reshape(per_map + (settings.bins,)),
-                result.inliers[:count, :width].reshape(shape))
+    rows = Rows() if group_array is None else Rows(
+        padded_on_device(group_array, padded_shape[1:]), maps)
+    result = _vote_compiled(padded_on_device(dx.reshape(count, width), padded_shape),
+                            padded_on_device(mask.reshape(count, width), padded_shape), rows,
+                            settings)
+    if padded_shape == shape:
+        return result
+    return _unpadded(result, shape, rows.maps_shape(shape))
+
+
+@partial(jax.jit, static_argnums=(1, 2))
+def _unpadded(vote: Vote, shape: tuple, maps_shape: tuple) -> Vote:
+    """The vote of padded matches [R', K'] as that of the matches of `shape` [..., K] (per-map
+    values of `maps_shape`): one compiled call."""
+    count = int(np.prod(shape[:-1], dtype=np.int64))
+    return Vote(vote.shift[:count].reshape(maps_shape), vote.winner[:count].reshape(maps_shape),
+                vote.histogram[:count].reshape(maps_shape + vote.histogram.shape[-1:]),
+                vote.inliers[:count, : shape[-1]].reshape(shape))
 
 
 def label_matches(dx, mask, vote: Vote | None = None, expected=None, tolerance: float = 30.0,
@@ -168,8 +179,9 @@ def _vote_native(dx, mask, rows: Rows, settings: VoteSettings) -> Vote:
     shape, maps_shape = dx.shape, rows.maps_shape(dx.shape)
     width = shape[-1]
     groups = jnp.zeros(width, jnp.int32) if rows.groups is None else rows.groups
+    rows_shape = (int(np.prod(shape[:-1], dtype=np.int64)), width)
     shift, winner, histogram, inliers = _native.vote(
-        dx.reshape(-1, width), mask.reshape(-1, width), groups, rows.count, *settings)
+        dx.reshape(rows_shape), mask.reshape(rows_shape), groups, rows.count, *settings)
     return Vote(shift.reshape(maps_shape), winner.reshape(maps_shape),
                 histogram.reshape(maps_shape + (settings.bins,)), inliers.reshape(shape))
 
@@ -216,17 +228,26 @@ def match_states(mask, correct) -> jax.Array:
 
 def checked_matches(dx, mask):
     """(dx float32, mask bool) checked on the host where concrete (then numpy arrays), for their
-    shapes where traced."""
-    dx = _checks.features_last("dx", dx, "matches")
+    shapes where traced. Only the matches (mask) of dx must be finite numbers float32 holds."""
+    concrete = _checks.is_concrete(dx)
+    if concrete:
+        dx = _checks.as_numeric("dx", dx)
+    if dx.ndim == 0:
+        raise ValueError("dx must have at least 1 dimension (matches last), got a scalar")
     if mask is None:
-        mask = (np.ones if _checks.is_concrete(dx) else jnp.ones)(dx.shape, bool)
+        mask = (np.ones if concrete else jnp.ones)(dx.shape, bool)
     elif _checks.is_concrete(mask):
         mask = _checks.as_mask("mask", mask, tuple(dx.shape))
     elif tuple(mask.shape) != tuple(dx.shape):
         raise ValueError(f"mask must have shape {tuple(dx.shape)}, got {tuple(mask.shape)}")
-    if _checks.is_concrete(dx, mask):
-        _checks.check_finite("dx", dx, where=mask)
-        return np.asarray(dx, np.float32), np.asarray(mask, bool)
+    if concrete:
+        # The kernels take dx as float32: beyond, matches would become infinite or be rounded.
+        matches = mask if _checks.is_concrete(mask) else None
+        dx = _checks.as_float32_values("dx", dx, where=matches)
+        if matches is not None:
+            _checks.check_finite("dx", dx, where=matches)
+            with np.errstate(over="ignore"):  # only entries that are not matches can overflow
+                return np.asarray(dx, np.float32), mask
     return jnp.asarray(dx, jnp.float32), jnp.asarray(mask).astype(bool)
 
 
@@ -240,7 +261,7 @@ def map_rows(shape, groups, num_groups) -> Rows:
 def _expected(expected, rows: Rows, shape):
     """The true shift per map, broadcast to the per-map shape of matches of `shape`."""
     if _checks.is_concrete(expected):
-        expected = _checks.as_numeric("expected", expected)
+        expected = _checks.as_float32_values("expected", expected)
         _checks.check_finite("expected", expected)
     per_map = rows.maps_shape(shape)
     try:

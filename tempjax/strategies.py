@@ -14,9 +14,11 @@ time, in cache, and give the same masks; the Monte-Carlo draw there uses the ker
 numbers (the same distribution; the same key gives the same draw on the same platform and
 kernels). Which kernels run is decided once per call (`_dispatch`).
 
-On the host (concrete inputs) NaN scores, negative `n`, `p` outside [0, 1] and group ids outside
-[0, num_groups) raise ValueError. Inside compiled code nothing can be checked: a NaN score then
-counts as the lowest score. Subnormal float32 scores (below 1.2e-38 in magnitude) count as 0, as
+On the host (concrete inputs) NaN scores, scores the kernels cannot hold (floats beyond float32's
+range, integers beyond int32's), negative `n`, `p` outside [0, 1] and group ids outside
+[0, num_groups) (or, without num_groups, beyond 2**24) raise ValueError naming the entry. Inside
+compiled code nothing can be checked: a NaN score then counts as the lowest score. Scores with no
+features ([..., 0]) give an empty mask of their shape. Subnormal float32 scores (below 1.2e-38 in magnitude) count as 0, as
 XLA flushes them on the CPU.
 """
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from jax import lax
 
 from . import _checks, _native, _sharding
+from ._aligned import aligned_empty
 from ._time import bucket
 
 KINDS = ("all", "n_best", "quantile", "monte_carlo")
@@ -98,20 +101,21 @@ QUANTILE_TIES = ("keep", "break")
 
 def _tie_keys(scores, response) -> jax.Array:
     """float32 [..., F] keys of the order (score, response, -index) within each row: the rank of
-    every feature among its row (exact below 2**24 features)."""
-    array = jnp.asarray(scores, jnp.float32)
+    every feature among its row (exact below 2**24 features). scores: checked by `_Batch.of`."""
+    # Ordered as the kernels hold them (integers as int32, exactly), not rounded to float32.
+    array = jnp.asarray(scores)
     width = array.shape[-1]
     if _checks.is_concrete(response):
-        response = _checks.as_numeric("response", response)
+        response = _checks.as_float32_values("response", response, int32=True)
         _checks.check_finite("response", response)
     try:
-        response = jnp.broadcast_to(jnp.asarray(response, jnp.float32), array.shape)
+        response = jnp.broadcast_to(jnp.asarray(response), array.shape)
     except ValueError:
         raise ValueError(f"response must have shape [F] = ({width},) or the shape of scores "
                          f"{tuple(array.shape)}, got {tuple(np.shape(response))}") from None
-    rows = array.reshape(-1, width)
+    rows = array.reshape(int(np.prod(array.shape[:-1], dtype=np.int64)), width)
     later = jnp.broadcast_to(-jnp.arange(width), rows.shape)
-    order = jnp.lexsort((later, response.reshape(-1, width), rows), axis=-1)
+    order = jnp.lexsort((later, response.reshape(rows.shape), rows), axis=-1)
     return jnp.argsort(order, axis=-1).astype(jnp.float32).reshape(array.shape)
 
 
@@ -273,7 +277,7 @@ def _perturbed_jax(scores, key, segments: _Segments, eps: float):
                         jnp.where(flat == jnp.inf, jnp.inf, 0.0))
     exponent = (lax.bitcast_convert_type(highest - lowest + eps, jnp.uint32) >> 23) & 0xFF
     scale = lax.bitcast_convert_type((254 - jnp.clip(exponent, 1, 253)) << 23, jnp.float32)
-    rows = flat.shape[0] // segments.width
+    rows = scores.shape[0]
     uniform = jax.random.uniform(key, (rows, _noise_width(scores)), jnp.float32,
                                  minval=np.finfo(np.float32).tiny, maxval=1.0)
     return weights * _per_feature(scale, segments) / -jnp.log(
@@ -444,7 +448,8 @@ def _segments(kernels: _Kernels, shape, groups, num_groups: int) -> _Segments:
     if groups is None:
         ids = jnp.broadcast_to(row, shape).reshape(-1)
         return _Segments(ids, rows, jnp.full((rows, 1), width, jnp.int32), width, jnp.bool_(True))
-    ids = (row * num_groups + groups).reshape(-1)
+    # One row's ids are its groups (no pass to add row x G).
+    ids = groups.reshape(-1) if rows == 1 else (row * num_groups + groups).reshape(-1)
     if groups.ndim == 1:
         # Every row's ids are its groups plus row x G: listed exactly where the groups are sorted.
         sizes, listed = kernels.sizes(groups, num_groups)
@@ -652,44 +657,56 @@ class _Batch(NamedTuple):
         return self.shape[:-1]
 
     def restore(self, mask: jax.Array) -> jax.Array:
-        return mask[:, : self.shape[-1]].reshape(self.shape)
+        if tuple(mask.shape) == (int(np.prod(self.leading, dtype=np.int64)), self.shape[-1]):
+            return mask.reshape(self.shape)
+        return _unpadded(mask, self.shape)
 
     @classmethod
     def of(cls, scores, groups, num_groups) -> "_Batch":
         array = _checks.features_last("scores", scores)
         shape = tuple(array.shape)
         width = shape[-1]
+        # Explicit: a reshape to (-1, 0) of no scores is ambiguous.
+        rows_shape = (int(np.prod(shape[:-1], dtype=np.int64)), width)
         # Inside compiled code the largest id is unknown: every feature could be its own map.
         group_array, count = _checks.group_ids(groups, shape, num_groups, batched=True,
                                                of="scores", traced_count=width)
         if not _checks.is_concrete(array, group_array):
-            rows = jnp.asarray(array).reshape(-1, width)
+            rows = jnp.asarray(array).reshape(rows_shape)
             if group_array is not None:
                 group_array = jnp.asarray(group_array)
                 if group_array.ndim > 1:
-                    group_array = group_array.reshape(-1, width)
+                    group_array = group_array.reshape(rows_shape)
             return cls(rows, group_array, count, shape)
         _checks.check_not_nan("scores", array, "; a score must be a number (-inf is allowed: "
                                                "the lowest score)")
-        rows = array.reshape(-1, width)
+        rows = array.reshape(rows_shape)
         padded = bucket(width)
-        if group_array is None:
-            if padded == width:
-                return cls(_sharding.place_features(rows, axis=-1), None, 1, shape)
-            group_array = np.zeros(width, np.int32)
+        if group_array is None and padded == width:
+            return cls(_sharding.place_features(rows, axis=-1), None, 1, shape)
         # One more map for the padding features; the map count is bucketed too.
         total = bucket(count + 1)
-        pad = padded - width
+        if group_array is None:
+            group_array = np.zeros(width, np.int32)
+        # One copy of each into the buffers the device adopts, already of the dtype it holds.
+        dtype = jax.dtypes.canonicalize_dtype(rows.dtype)
+        padded_rows = aligned_empty((len(rows), padded), dtype)
+        padded_rows[:, :width] = rows
         # Distinct scores in the padding map: ties there would cost a pass breaking them by index.
-        rows = np.concatenate([rows, np.broadcast_to(np.arange(pad).astype(rows.dtype),
-                                                     (len(rows), pad))], axis=1)
-        if group_array.ndim == 1:
-            group_array = np.pad(group_array, (0, pad), constant_values=total - 1)
-        else:
-            group_array = np.pad(group_array.reshape(-1, width), ((0, 0), (0, pad)),
-                                 constant_values=total - 1)
-        return cls(_sharding.place_features(rows, axis=-1),
-                   _sharding.place_features(group_array, axis=-1), total, shape)
+        padded_rows[:, width:] = np.arange(padded - width).astype(dtype)
+        if group_array.ndim > 1:
+            group_array = group_array.reshape(rows_shape)
+        padded_groups = aligned_empty(group_array.shape[:-1] + (padded,), np.int32)
+        padded_groups[..., :width] = group_array
+        padded_groups[..., width:] = total - 1
+        return cls(_sharding.place_features(padded_rows, axis=-1),
+                   _sharding.place_features(padded_groups, axis=-1), total, shape)
+
+
+@partial(jax.jit, static_argnums=1)
+def _unpadded(mask, shape):
+    """The mask [R, F'] of padded rows as the mask of the scores of `shape` [..., F]."""
+    return mask[:, : shape[-1]].reshape(shape)
 
 
 def _count_parameter(name: str, value, leading) -> jax.Array:
@@ -702,8 +719,8 @@ def _count_parameter(name: str, value, leading) -> jax.Array:
             flat = int(np.flatnonzero(array < 0)[0])
             where = f"[{flat}]" if array.ndim else ""
             raise ValueError(f"{name}{where} must be >= 0, got {array.reshape(-1)[flat].item()!r}")
-        array = np.minimum(array, np.iinfo(np.int32).max).astype(np.int32)
-        value = array
+        return _broadcast_parameter(name, np.asarray(np.minimum(array, np.iinfo(np.int32).max),
+                                                     np.int32), leading)
     return _broadcast_parameter(name, jnp.asarray(value).astype(jnp.int32), leading)
 
 
@@ -718,15 +735,17 @@ def _probability_parameter(name: str, value, leading) -> jax.Array:
             where = f"[{flat}]" if array.ndim else ""
             raise ValueError(f"{name}{where} must be in [0, 1], got "
                              f"{array.reshape(-1)[flat].item()!r}")
-        value = array.astype(np.float32)
+        return _broadcast_parameter(name, array.astype(np.float32), leading)
     return _broadcast_parameter(name, jnp.asarray(value).astype(jnp.float32), leading)
 
 
-def _broadcast_parameter(name: str, value: jax.Array, leading) -> jax.Array:
+def _broadcast_parameter(name: str, value, leading):
+    """`value` broadcast to the leading shape: numpy where concrete (no device round trips before
+    the kernel's call), else traced."""
     if leading is None:
         return value
     try:
-        return jnp.broadcast_to(value, leading)
+        return (np if isinstance(value, np.ndarray) else jnp).broadcast_to(value, leading)
     except ValueError:
         raise ValueError(f"{name} must be a scalar or of the leading shape {tuple(leading)} of "
                          f"the scores, got shape {value.shape}") from None

@@ -1,5 +1,6 @@
 """Histogram voting and match labels against a plain re-statement of the BearNav rule."""
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -161,6 +162,62 @@ def test_bad_input_is_a_clear_error():
         H.label_matches(np.zeros((1, 2)), np.ones((1, 2), bool))
     with pytest.raises(ValueError, match="per-map shape"):
         H.label_matches(np.zeros((2, 2)), np.ones((2, 2), bool), expected=[1.0, 2.0, 3.0])
+
+
+def test_matches_float32_cannot_hold_are_refused_where_they_are_matches():
+    with pytest.raises(ValueError, match=r"dx\[0, 1\] = 1e\+39 is beyond \+-3.4e38"):
+        H.histogram_vote(np.array([[1.0, 1e39, 2.0]]))
+    with pytest.raises(ValueError, match=r"dx\[2\] = 16777217 is beyond \+-2\*\*24"):
+        H.histogram_vote(np.array([1, 2, 2**24 + 1]))
+    with pytest.raises(ValueError, match=r"dx\[0\] = 3000000000 is beyond \+-2\*\*24"):
+        H.histogram_vote(np.array([3_000_000_000, 1, 2]), groups=[0, 0, 1])
+    with pytest.raises(ValueError, match=r"expected = 1e\+39 is beyond \+-3.4e38"):
+        H.label_matches(np.zeros(2), np.ones(2, bool), expected=1e39)
+    with pytest.raises(ValueError, match=r"groups\[1\] = 3000000000 is outside \[0, 16777216\)"):
+        H.histogram_vote(np.zeros(2), groups=np.array([0, 3_000_000_000]))
+    with pytest.raises(ValueError, match=r"groups\[0\] = nan is not finite"):
+        H.histogram_vote(np.zeros(2), groups=np.array([np.nan, 0.0]))
+    # Where they are not matches, entries may be anything, without a warning.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        vote = H.histogram_vote(np.array([1e39, 1.0, 2.0, 3.0, np.nan, 3e9]),
+                                np.array([False, True, True, True, False, False]))
+    assert float(vote.shift) == 2.0
+    assert np.asarray(vote.inliers).tolist() == [False, True, True, True, False, False]
+    # Integers float32 holds exactly are matches as they are.
+    edges = H.histogram_vote(np.array([2**24, 2**24 - 20, -(2**24)]))
+    assert np.flatnonzero(np.asarray(edges.histogram)).tolist() == [0, 40]
+
+
+@pytest.mark.parametrize("shape", [(0,), (3, 0), (0, 5), (2, 2, 0)])
+def test_no_matches_give_no_shift(shape):
+    for vote in (H.histogram_vote(np.zeros(shape)),
+                 jax.jit(H.histogram_vote)(jnp.zeros(shape, jnp.float32))):
+        assert vote.shift.shape == vote.winner.shape == shape[:-1]
+        assert vote.histogram.shape == shape[:-1] + (41,)
+        assert vote.inliers.shape == shape
+        assert not np.asarray(vote.shift).any() and not np.asarray(vote.histogram).any()
+    grouped = H.histogram_vote(np.zeros(shape), groups=np.zeros(shape[-1], np.int32),
+                               num_groups=3)
+    assert grouped.shift.shape == shape[:-1] + (3,) and not np.asarray(grouped.shift).any()
+
+
+def test_padding_is_invisible_to_the_vote():
+    """Sizes that are and are not shape buckets give the vote of the unpadded matches."""
+    rng = np.random.default_rng(4)
+    settings = H.VoteSettings()
+    compiled = jax.jit(lambda d, m, r: H.vote(d, m, r, settings))
+    for shape in [(1, 1024), (3, 1000), (1025, 8), (2, 3, 9)]:
+        dx = rng.uniform(-500, 500, shape).astype(np.float32)
+        mask = rng.random(shape) < 0.8
+        groups = np.sort(rng.integers(0, 4, shape[-1])).astype(np.int32)
+        for rows, extra in ((H.Rows(), {}), (H.Rows(jnp.asarray(groups), 4),
+                                              dict(groups=groups, num_groups=4))):
+            called, direct = H.histogram_vote(dx, mask, **extra), compiled(dx, mask, rows)
+            for name in H.Vote._fields:
+                np.testing.assert_array_equal(np.asarray(getattr(called, name)),
+                                              np.asarray(getattr(direct, name)),
+                                              err_msg=f"{name} of {shape}")
 
 
 def test_traced_input_is_checked_for_its_shapes():

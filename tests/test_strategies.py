@@ -435,6 +435,101 @@ def test_bad_input_is_a_clear_error():
         S.n_best(np.stack([good, good]), [1, 2, 3])
 
 
+EVERY_STRATEGY = {
+    "n_best": lambda scores, **k: S.n_best(scores, 1, **k),
+    "quantile": lambda scores, **k: S.quantile(scores, 0.5, **k),
+    "quantile, ties broken": lambda scores, **k: S.quantile(scores, 0.5, ties="break", **k),
+    "monte_carlo": lambda scores, **k: S.monte_carlo(scores, 1, jax.random.key(0), **k),
+    "Strategy.select": lambda scores, **k: S.strategy("n_best", 1).select(scores, **k),
+    "all": lambda scores, **k: S.all(scores, **k),
+}
+
+
+@pytest.mark.parametrize("name", EVERY_STRATEGY)
+def test_scores_the_kernels_cannot_hold_are_refused_naming_the_entry(name):
+    select = EVERY_STRATEGY[name]
+    with pytest.raises(ValueError, match=r"scores\[1\] = 1e\+39 is beyond \+-3.4e38"):
+        select(np.array([1.0, 1e39, 1e40]))
+    with pytest.raises(ValueError, match=r"scores\[0, 2\] = -1e\+40 is beyond"):
+        select(np.array([[1.0, 2.0, -1e40]]), groups=[0, 0, 1])
+    with pytest.raises(ValueError, match=r"scores\[0\] = 3000000000 is beyond \[-2\*\*31"):
+        select(np.array([3_000_000_000, 1, 2]))
+    with pytest.raises(ValueError, match=r"scores\[2\] = -2147483649 is beyond"):
+        select(np.array([0, 1, -(2**31) - 1], np.int64))
+    # What float32 and int32 hold is taken as it is: infinities, the largest float32, the int32
+    # range, integers float32 would round.
+    edges = np.array([np.inf, -np.inf, np.finfo(np.float32).max, 1.0])
+    assert select(edges).shape == (4,)
+    assert select(np.array([2**31 - 1, -(2**31), 2**24 + 1, 2**24])).shape == (4,)
+
+
+def test_integer_scores_beyond_float32s_exact_range_are_exact():
+    scores = np.array([2**24 + 1, 2**24, 2, 2**30 + 1, 2**30], np.int64)
+    groups = np.array([0, 0, 0, 1, 1])
+    assert S.n_best(scores, 1, groups).tolist() == [True, False, False, True, False]
+    for ties in S.QUANTILE_TIES:
+        assert S.quantile(scores, 0.5, groups, ties=ties).tolist() == [
+            True, True, False, True, False], ties
+    # The response orders only equal scores: 2**24 + 1 and 2**24 are not equal.
+    assert S.quantile(scores, 0.5, groups, ties="break", response=[0, 9, 0, 0, 9]).tolist() == [
+        True, True, False, True, False]
+    assert S.quantile(scores[:2], 0.5, ties="break", response=[0, 9]).tolist() == [True, False]
+
+
+def test_responses_float32_cannot_hold_are_refused():
+    scores = np.array([1.0, 1.0, 2.0])
+    with pytest.raises(ValueError, match=r"response\[1\] = 1e\+40 is beyond \+-3.4e38"):
+        S.quantile(scores, 0.5, ties="break", response=np.array([0.0, 1e40, 1.0]))
+    with pytest.raises(ValueError, match=r"response\[0\] = 3000000000 is beyond"):
+        S.quantile(scores, 0.5, ties="break", response=np.array([3_000_000_000, 1, 2]))
+    with pytest.raises(ValueError, match=r"response\[2\] = nan is not finite"):
+        S.quantile(scores, 0.5, ties="break", response=np.array([0.0, 1.0, np.nan]))
+    # Integer responses beyond float32's exact integers still order exactly.
+    assert S.quantile(scores[:2], 0.5, ties="break",
+                      response=np.array([2**24, 2**24 + 1])).tolist() == [False, True]
+
+
+@pytest.mark.parametrize("name", EVERY_STRATEGY)
+@pytest.mark.parametrize("shape", [(0,), (3, 0), (0, 5), (2, 3, 0)])
+def test_no_features_give_an_empty_mask(name, shape):
+    select = EVERY_STRATEGY[name]
+    for scores in (np.zeros(shape, np.float32), []) if shape == (0,) else (
+            np.zeros(shape, np.float32),):
+        mask = select(scores)
+        assert mask.shape == shape and mask.dtype == jnp.bool_
+    assert select(np.zeros(shape), groups=np.zeros(shape[-1], np.int32)).shape == shape
+    compiled = jax.jit(lambda s: select(s))(jnp.zeros(shape, jnp.float32))
+    assert compiled.shape == shape and compiled.dtype == jnp.bool_
+
+
+@pytest.mark.parametrize("groups, message", [
+    ([0, np.nan, 1], r"groups\[1\] = nan is not finite"),
+    ([0, 1, np.inf], r"groups\[2\] = inf is not finite"),
+    ([0, 2.5, 1], r"groups\[1\] = 2.5 is not an integer"),
+    ([0, 3_000_000_000, 1], r"groups\[1\] = 3000000000 is outside \[0, 16777216\)"),
+    ([2**24, 0, 1], r"groups\[0\] = 16777216 is outside \[0, 16777216\)"),
+])
+def test_group_ids_that_cannot_number_maps_are_refused_without_num_groups(groups, message):
+    with pytest.raises(ValueError, match=message):
+        S.n_best(np.array([1.0, 2.0, 3.0]), 1, np.array(groups))
+
+
+def test_padding_is_invisible_to_every_strategy():
+    """Calls of sizes that are and are not shape buckets, with and without groups, select as the
+    reference does (the padding features are a map of their own, never part of the mask)."""
+    rng = np.random.default_rng(11)
+    for width in (8, 9, 1000, 1024, 65536 + 3):
+        scores = rng.standard_normal((2, width)).astype(np.float32)
+        groups = np.sort(rng.integers(0, 5, width)).astype(np.int32)
+        for row in range(2):
+            np.testing.assert_array_equal(np.asarray(S.n_best(scores, 3, groups))[row],
+                                          reference_n_best(scores[row], 3, groups),
+                                          err_msg=str(width))
+        flat = np.asarray(S.n_best(scores[0], 3))
+        np.testing.assert_array_equal(flat, reference_n_best(scores[0], 3,
+                                                             np.zeros(width, int)))
+
+
 def test_traced_input_is_checked_for_its_shapes():
     """Inside compiled code the same checks as on the host, as far as shapes tell."""
     good = jnp.array([0.5, 0.2, 1.0], jnp.float32)
