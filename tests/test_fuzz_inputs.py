@@ -441,6 +441,31 @@ def test_damaged_presence_sequence_files_name_the_file(tmp_path):
         tj.datasets.read_presence_sequence(path, shift=1e300)
 
 
+# -- the simulator: sizes memory cannot hold, pixels float32 cannot hold ---------------------------
+
+@pytest.mark.parametrize("arguments, match", [
+    (dict(features_per_map=10**9, days=1000),  # 116 TiB: more than any machine's memory
+     r"1000000000 features x 1000 traversals .* need about 1.19e\+05 GiB to simulate"),
+    (dict(start=2**60), r"start = 1152921504606846976 s, days = 1 .* beyond \+-2\*\*53 s"),
+    (dict(map_interval=1e300), r"map_interval = 1e\+300 s x num_maps = 1 put visits"),
+    (dict(shift_std=1e300), r"shift_std = 1e\+300 px is outside the supported range"),
+    (dict(pixel_noise=1e39), r"pixel_noise = 1e\+39 px is outside the supported range"),
+    (dict(tolerance=1e300), r"tolerance = 1e\+300 px is outside the supported range"),
+    (dict(image_size=(1e300, 10)), r"image_size\[0\] = 1e\+300 px is outside the supported"),
+])
+def test_simulated_routes_beyond_memory_or_float32_are_refused_naming_the_argument(arguments,
+                                                                                   match):
+    sizes = dict(num_maps=1, features_per_map=1, days=1, traversals_per_day=1)
+    with pytest.raises(ValueError, match=match):
+        tj.datasets.simulate_route(**{**sizes, **arguments})
+
+
+def test_behaviour_weights_near_the_largest_float_are_normalised():
+    route = tj.datasets.simulate_route(num_maps=1, features_per_map=50, days=1,
+                                       behaviour_fractions={"stable": 1e308, "noisy": 1e308})
+    assert set(route.behaviour_names) == {"stable", "noisy"}
+
+
 # -- the benchmark runner's arguments --------------------------------------------------------------
 
 @pytest.mark.parametrize("arguments, message", [

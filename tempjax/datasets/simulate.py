@@ -33,13 +33,14 @@ traversals):
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from .. import _checks
-from .._time import as_origin
+from .._time import TIME_LIMIT, as_origin
 from ..history import History
 
 BEHAVIOURS = ("stable", "daily", "vanishing", "appearing", "noisy")
@@ -56,6 +57,7 @@ _WRONG = np.array([(0.01, 0.05), (0.03, 0.10), (0.02, 0.08), (0.02, 0.08), (0.25
 _FALSE = np.array([(0.01, 0.04), (0.06, 0.20), (0.06, 0.20), (0.06, 0.20), (0.10, 0.25)])
 _DAILY_SHARPNESS = 15.0  # how abruptly a daily feature appears and disappears around its window
 _SHIFT_SMOOTHING = 11  # maps over which the heading shift is correlated
+_MAX_PIXELS = float(1 << 24)  # pixel quantities are float32: beyond, they lose whole pixels
 
 
 class SimulatedRoute(NamedTuple):
@@ -149,10 +151,16 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
     map_interval = _checks.positive("map_interval", map_interval)
     abort_probability = _checks.probability("abort_probability", abort_probability)
     fractions = _fractions(behaviour_fractions)
-    shift_std = _checks.non_negative("shift_std", shift_std)
-    pixel_noise = _checks.non_negative("pixel_noise", pixel_noise)
+    shift_std = _checks.within("shift_std", shift_std, 0.0, _MAX_PIXELS, " px")
+    pixel_noise = _checks.within("pixel_noise", pixel_noise, 0.0, _MAX_PIXELS, " px")
     tolerance = _checks.positive("tolerance", tolerance)
+    tolerance = _checks.within("tolerance", tolerance, 0.0, _MAX_PIXELS, " px")
     width, height = _image_size(image_size)
+    latest = abs(start) + days * DAY + 1.5 * map_interval * num_maps
+    if latest > TIME_LIMIT:
+        raise ValueError(f"start = {start} s, days = {days} and map_interval = {map_interval!r} s "
+                         f"x num_maps = {num_maps} put visits up to {latest:.4g} s from 0, beyond "
+                         "+-2**53 s, the times tempjax holds")
     alias_probability = _checks.probability("alias_probability", alias_probability)
     adverse_probability = _checks.probability("adverse_probability", adverse_probability)
     settings = dict(num_maps=num_maps, features_per_map=features_per_map, days=days,
@@ -166,6 +174,7 @@ def simulate_route(num_maps: int = 100, features_per_map: int = 100, days: int =
     rng = np.random.default_rng(seed)
     num_features = num_maps * features_per_map
     num_traversals = days * traversals_per_day
+    _check_memory(num_features, num_maps, num_traversals)
     feature_map = np.repeat(np.arange(num_maps, dtype=np.int32), features_per_map)
 
     visit_times, visit_mask = _visits(rng, num_maps, days, traversals_per_day, map_interval,
@@ -307,8 +316,9 @@ def _fractions(fractions) -> np.ndarray:
                          f"choose from {BEHAVIOURS}")
     weights = np.array([_checks.non_negative(f"behaviour_fractions[{name!r}]",
                                              fractions.get(name, 0.0)) for name in BEHAVIOURS])
-    if weights.sum() <= 0:
+    if weights.max() <= 0:
         raise ValueError(f"behaviour_fractions must have a positive weight, got {fractions!r}")
+    weights = weights / weights.max()  # a sum of weights near the largest float stays finite
     return weights / weights.sum()
 
 
@@ -316,7 +326,29 @@ def _image_size(image_size):
     if len(image_size) != 2:
         raise ValueError(f"image_size must be (width, height), got {image_size!r}")
     width, height = (_checks.positive(f"image_size[{i}]", v) for i, v in enumerate(image_size))
+    for index, value in enumerate((width, height)):
+        _checks.within(f"image_size[{index}]", value, 0.0, _MAX_PIXELS, " px")
     return width, height
+
+
+# Peak bytes the simulation holds per feature (or map) and traversal: its [F, T] and [M, T]
+# temporaries (75-100 bytes measured).
+_BYTES_PER_CELL = 128
+
+
+def _check_memory(num_features: int, num_maps: int, num_traversals: int) -> None:
+    """Refuse a route whose simulation would need more than the machine's memory (it would be
+    killed, not raise)."""
+    needed = (num_features + num_maps) * num_traversals * _BYTES_PER_CELL
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not known on this system
+        return
+    if needed > total:
+        raise ValueError(f"{num_features} features x {num_traversals} traversals (num_maps x "
+                         "features_per_map x days x traversals_per_day) need about "
+                         f"{needed / 2**30:.3g} GiB to simulate, more than this machine's "
+                         f"{total / 2**30:.3g} GiB")
 
 
 def _at_least_one(name, value) -> int:
