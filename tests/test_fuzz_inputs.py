@@ -466,6 +466,34 @@ def test_behaviour_weights_near_the_largest_float_are_normalised():
     assert set(route.behaviour_names) == {"stable", "noisy"}
 
 
+@pytest.mark.parametrize("damage, match", [
+    ("truncated", r"File is not a zip file"),
+    ("settings not JSON", r"not a simulated-route truth file \(Expecting"),
+    ("settings a list", r"settings are not a JSON object"),
+    ("dx of another shape", r"dx has shape \(1, 2\), but the history at .* needs \(6, 2\)"),
+    ("behaviour out of range", r"behaviour\[0\] = 9 is outside \[0, 5\)"),
+    ("missing shifts", r"missing \['shifts'\]"),
+])
+def test_a_damaged_simulated_route_truth_file_is_named(tmp_path, damage, match):
+    route = tj.datasets.simulate_route(num_maps=2, features_per_map=3, days=1,
+                                       traversals_per_day=2)
+    truth = route.save(tmp_path / "route.npz")
+    if damage == "truncated":
+        truth.write_bytes(truth.read_bytes()[:200])
+    else:
+        with np.load(truth) as data:
+            arrays = {key: data[key] for key in data.files}
+        {"settings not JSON": lambda: arrays.__setitem__("settings", np.asarray("{")),
+         "settings a list": lambda: arrays.__setitem__("settings", np.asarray("[1]")),
+         "dx of another shape": lambda: arrays.__setitem__("dx", arrays["dx"][:1]),
+         "behaviour out of range": lambda: arrays["behaviour"].__setitem__(0, 9),
+         "missing shifts": lambda: arrays.pop("shifts")}[damage]()
+        with open(truth, "wb") as file:
+            np.savez(file, **arrays)
+    refused_naming(truth, lambda: tj.datasets.SimulatedRoute.load(tmp_path / "route.npz"),
+                   match=match)
+
+
 # -- the benchmark runner's arguments --------------------------------------------------------------
 
 @pytest.mark.parametrize("arguments, message", [

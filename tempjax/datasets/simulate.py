@@ -41,7 +41,7 @@ import numpy as np
 
 from .. import _checks
 from .._time import TIME_LIMIT, as_origin
-from ..history import History
+from ..history import History, read_npz
 
 BEHAVIOURS = ("stable", "daily", "vanishing", "appearing", "noisy")
 DEFAULT_FRACTIONS = {"stable": 0.35, "daily": 0.25, "vanishing": 0.15, "appearing": 0.10,
@@ -103,20 +103,30 @@ class SimulatedRoute(NamedTuple):
 
     @classmethod
     def load(cls, path) -> "SimulatedRoute":
-        """Read a route written by `save` (the History at `path`, the truth beside it)."""
+        """Read a route written by `save` (the History at `path`, the truth beside it); a truth
+        file that is damaged or does not fit the history is a ValueError naming it."""
         history = History.load(path)
         truth = truth_path(path)
-        try:
-            with np.load(truth, allow_pickle=False) as data:
-                fields = {key: data[key] for key in data.files}
-        except (OSError, ValueError) as error:
-            raise ValueError(f"{truth}: not a simulated-route truth file ({error})") from None
         names = [field for field in cls._fields if field not in ("history", "settings")]
-        missing = sorted(set(names + ["settings"]) - fields.keys())
-        if missing:
-            raise ValueError(f"{truth}: not a simulated-route truth file (missing {missing})")
-        return cls(history, *(fields[name] for name in names),
-                   settings=json.loads(str(fields["settings"])))
+        fields = read_npz(truth, (*names, "settings"), ("behaviours",),
+                          "a simulated-route truth file")
+        try:
+            settings = json.loads(str(fields["settings"]))
+            if not isinstance(settings, dict):
+                raise ValueError("settings are not a JSON object")
+            features, steps = history.num_features, history.num_steps
+            shapes = dict(behaviour=(features,), shifts=(history.num_maps, steps),
+                          dx=(features, steps), match_probability=(features, steps),
+                          change_times=(features,), peak_hours=(features,))
+            for name, shape in shapes.items():
+                _checks.as_numeric(name, fields[name])
+                if fields[name].shape != shape:
+                    raise ValueError(f"{name} has shape {fields[name].shape}, but the history "
+                                     f"at {path} needs {shape}")
+            _checks.as_indices("behaviour", fields["behaviour"], len(BEHAVIOURS))
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{truth}: not a simulated-route truth file ({error})") from None
+        return cls(history, *(fields[name] for name in names), settings=settings)
 
 
 def truth_path(path) -> Path:
