@@ -240,10 +240,27 @@ def test_prediction_times_far_from_the_reference_are_refused_with_the_range():
                                         r"range \[7200, 58989599\] s"),
     (lambda: fremen(periods=np.arange(1.0, 9000.0)), r"at most 8192"),
     (lambda: time_histogram(1e10, 1), r"outside the supported range \[1, 1048576\]"),
+    (lambda: time_histogram(1e39, 1e33), r"period = 1e\+39 s is outside the supported range"),
+    (lambda: time_histogram(1e-40, 1e-40), r"period = 1e-40 s is outside the supported range"),
+    (lambda: tj.models.adaptive_histogram(period=1e39), r"period = 1e\+39 s is outside"),
+    (lambda: tj.models.adaptive_histogram(period=1e-36, depth=8),
+     r"period = 1e-36 s is outside the supported range \[3.00927e-36"),
+    (lambda: tj.models.adaptive_histogram(min_observations=2**40),
+     r"min_observations = 1099511627776 is outside the supported range \[1, 2147483647\]"),
+    (lambda: tj.models.weighted_sum(w=1e39), r"w = 1e\+39 is outside the supported range"),
+    (lambda: tj.models.weighted_sum(w=1e-50), r"w = 1e-50 is outside the supported range"),
 ])
 def test_parameters_beyond_float32_are_refused_with_the_supported_range(build, match):
     with pytest.raises(ValueError, match=match):
         build()
+
+
+def test_a_weight_of_zero_and_the_largest_float32_weight_are_kept():
+    history = tj.History.from_events([[0.0, 10.0, 20.0]], [[1, -1, 1]])
+    for w, expected in ((0.0, 2.0), (float(np.finfo(np.float32).max), 2.0 - 3.4028235e38)):
+        model = tj.models.weighted_sum(w=w)
+        np.testing.assert_allclose(np.asarray(model.predict(tj.fit(model, history), 30.0)),
+                                   [expected], rtol=1e-6)
 
 
 def test_the_smallest_supported_tau_keeps_only_the_latest_observation():

@@ -24,12 +24,13 @@ import jax.numpy as jnp
 
 from .. import _checks
 from .base import Kernel, TemporalModel, make_model
-from .histogram import _bin_counts
+from .histogram import SECONDS_RANGE, _bin_counts
 from .registry import ModelSpec, Option, integer, number, register
 
 __all__ = ["adaptive_histogram"]
 
 MAX_DEPTH = 16
+MAX_OBSERVATIONS = 2**31 - 1
 
 
 class AdaptiveHistogramStats(NamedTuple):
@@ -46,13 +47,16 @@ def adaptive_histogram(period: float = 604800.0, depth: int = 8, min_observation
     of 39.4 minutes); predict gives P(state == +1) [F]. min_observations: the fewest observations
     in each half of a bin for it to split on its rates; z: the z statistic above which the halves'
     rates differ (3.0: about 0.3 % two-sided false splits per test)."""
-    period = _checks.positive("period", period)
     depth = _checks.count("depth", depth)
     if not 1 <= depth <= MAX_DEPTH:
         raise ValueError(f"depth must be in 1 .. {MAX_DEPTH} (2**depth base bins), got {depth}")
+    # The base bins' width must be a normal float32 number too.
+    period = _checks.within("period", period, SECONDS_RANGE[0] * (1 << depth), SECONDS_RANGE[1],
+                            " s")
     min_observations = _checks.count("min_observations", min_observations)
-    if min_observations < 1:
-        raise ValueError(f"min_observations must be >= 1, got {min_observations}")
+    if not 1 <= min_observations <= MAX_OBSERVATIONS:
+        raise ValueError(f"min_observations = {min_observations} is outside the supported range "
+                         f"[1, {MAX_OBSERVATIONS}] (the counts are int32)")
     z = _checks.positive("z", z)
     bins = 1 << depth
     bin_width = period / bins
@@ -102,4 +106,5 @@ register(ModelSpec(
              Option("z", number, "z statistic above which two halves' rates differ")),
     examples={"adaptive_histogram": {"period": 86400.0, "depth": 6}},
     invalid=({"period": 0.0}, {"period": -1.0}, {"depth": 0}, {"depth": 17},
-             {"min_observations": 0}, {"z": 0.0}, {"z": -1.0})))
+             {"min_observations": 0}, {"min_observations": 2**31}, {"period": 1e39},
+             {"z": 0.0}, {"z": -1.0})))

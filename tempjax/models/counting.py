@@ -5,6 +5,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from .. import _checks
@@ -13,6 +14,8 @@ from .base import Kernel, TemporalModel, make_model
 from .registry import ModelSpec, Option, number, register
 
 __all__ = ["static", "sum", "weighted_sum"]
+
+W_RANGE = (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))
 
 
 class Counts(NamedTuple):
@@ -79,6 +82,8 @@ def static() -> TemporalModel:
 def weighted_sum(w: float = 2.0) -> TemporalModel:
     """Score n+ - w n- (correct matches minus w times incorrect ones; unmatched add nothing)."""
     w = _checks.non_negative("w", w)
+    if w != 0.0:  # float32 would round it to inf (every mismatched feature tied) or to 0
+        w = _checks.within("w", w, W_RANGE[0], W_RANGE[1])
     return _counting_model(
         "weighted_sum", {"w": w},
         lambda c: c.matched.astype(jnp.float32) - w * c.mismatched.astype(jnp.float32))
@@ -95,4 +100,4 @@ register(ModelSpec("sum", sum))
 register(ModelSpec(
     "weighted_sum", weighted_sum,
     options=(Option("w", number, "weight of an incorrect match (score n+ - w n-)"),),
-    examples={"weighted_sum": {"w": 2.0}}, invalid=({"w": -1.0}, {"w": float("nan")})))
+    examples={"weighted_sum": {"w": 2.0}}, invalid=({"w": -1.0}, {"w": float("nan")}, {"w": 1e39}, {"w": 1e-50})))

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _checks
 from ..history import Observations
@@ -21,6 +22,9 @@ from .registry import ModelSpec, Option, number, register
 __all__ = ["time_histogram"]
 
 MAX_BINS = 1 << 20  # a week in seconds is 604800 bins
+# Periods and bin widths float32 holds as normal numbers: the kernels bin float32 offsets, and a
+# period float32 rounds to inf or 0 would put every observation in one bin.
+SECONDS_RANGE = (float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max))
 
 
 class HistogramStats(NamedTuple):
@@ -33,8 +37,8 @@ class HistogramStats(NamedTuple):
 def time_histogram(period: float = 604800.0, bin_width: float = 600.0) -> TemporalModel:
     """Histogram of (t mod period) in bins of `bin_width` seconds (default: the week in 10 minutes);
     predict gives P(state == +1) [F]. period must be a multiple of bin_width."""
-    period = _checks.positive("period", period)
-    bin_width = _checks.positive("bin_width", bin_width)
+    period = _checks.within("period", period, *SECONDS_RANGE, " s")
+    bin_width = _checks.within("bin_width", bin_width, *SECONDS_RANGE, " s")
     bins = round(period / bin_width)
     if bins > MAX_BINS:
         raise ValueError(f"period / bin_width = {period / bin_width:.6g} bins is outside the "
@@ -86,4 +90,4 @@ register(ModelSpec(
              Option("bin_width", number, "seconds per bin (period must be a multiple)")),
     examples={"time_histogram": {"bin_width": 3600.0}},
     invalid=({"period": 0.0}, {"bin_width": -1.0}, {"bin_width": 7000.0},
-             {"period": 1e10, "bin_width": 1.0})))
+             {"period": 1e10, "bin_width": 1.0}, {"period": 1e39, "bin_width": 1e33})))
