@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import os
 import platform
 import sys
+import threading
 import time
 
 import jax
@@ -55,12 +58,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="bench-results.json", help="JSON file to write")
 
 
+_HEARTBEAT_S = 30.0
+
+
+@contextlib.contextmanager
+def _progress(name: str, sizes: list, repeats: int):
+    """Lines on stderr while benchmark `name` runs (a benchmark can take minutes): when it starts,
+    every _HEARTBEAT_S seconds while it runs, and when it ends."""
+    start = time.perf_counter()
+    print(f"{name}: running {', '.join(f'{size:.0e}' for size in sizes)} features x {repeats} "
+          "repeats", file=sys.stderr, flush=True)
+    done = threading.Event()
+
+    def beat():
+        while not done.wait(_HEARTBEAT_S):
+            print(f"{name}: still running ({time.perf_counter() - start:.0f} s)",
+                  file=sys.stderr, flush=True)
+
+    thread = threading.Thread(target=beat, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+    print(f"{name}: done in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
+
+
 def run(args) -> int:
     rows = []
     for name in args.names or BENCHMARKS:
         module = importlib.import_module(f"benchmarks.bench_{name}")
-        rows += module.run(args.sizes, args.repeats)
-    print(format_table(rows), flush=True)
+        with _progress(name, args.sizes, args.repeats):
+            found = module.run(args.sizes, args.repeats)
+        # Each benchmark's table as soon as it is measured, not all of them at the end.
+        print(format_table(found), flush=True)
+        rows += found
     report = {"created": time.strftime("%Y-%m-%dT%H:%M:%S"), "jax": jax.__version__,
               "device": str(jax.devices()[0]), "machine": platform.machine(),
               "rows": [row.as_dict() for row in rows]}
@@ -78,6 +111,11 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown benchmark(s) {', '.join(unknown)}; choose from "
                      f"{', '.join(BENCHMARKS)}")
+    # The report is written after minutes of work: a place it cannot go is refused first.
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if os.path.isdir(args.out) or not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        parser.error(f"argument --out: {args.out!r} cannot be written (a folder, or a folder "
+                     "that does not exist or is not writable)")
     return run(args)
 
 

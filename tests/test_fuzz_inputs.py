@@ -530,6 +530,40 @@ def test_benchmark_arguments_are_checked_by_the_parser(capsys, arguments, messag
     assert message in capsys.readouterr().err
 
 
+def test_benchmark_output_is_checked_before_any_work(tmp_path, capsys, monkeypatch):
+    import benchmarks.bench_counting as counting
+    from benchmarks.__main__ import main
+
+    monkeypatch.setattr(counting, "run", lambda sizes, repeats: pytest.fail("benchmark ran"))
+    for out in (tmp_path, tmp_path / "absent" / "bench.json"):
+        with pytest.raises(SystemExit) as caught:
+            main(["counting", "--out", str(out)])
+        assert caught.value.code == 2
+        assert f"argument --out: {str(out)!r} cannot be written" in capsys.readouterr().err
+
+
+def test_benchmarks_report_progress_while_they_run(tmp_path, capsys, monkeypatch):
+    import benchmarks.__main__ as runner
+    import benchmarks.bench_counting as counting
+    from benchmarks._harness import Row
+
+    def slow(sizes, repeats):
+        time.sleep(0.5)
+        return [Row("counting", "sum", sizes[0], 8, 0.1, 0.01)]
+
+    monkeypatch.setattr(counting, "run", slow)
+    monkeypatch.setattr(runner, "_HEARTBEAT_S", 0.1)
+    out = tmp_path / "bench.json"
+    assert runner.main(["counting", "--sizes", "100", "--repeats", "1", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert lines[0] == "counting: running 1e+02 features x 1 repeats"
+    assert "counting: still running (0 s)" in lines[1:-1]
+    assert re.fullmatch(r"counting: done in 0\.\d s", lines[-1])
+    assert "sum" in captured.out and f"wrote {out}" in captured.out
+    assert out.is_file()
+
+
 # -- warnings for times that make the temporal models meaningless --------------------------------
 
 def test_equal_and_millisecond_times_warn_and_ordinary_times_do_not():
