@@ -3,8 +3,10 @@ static tables of tempjax/cli/_names.py, which must agree with the modules they c
 import inspect
 import json
 import pprint
+import statistics
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -38,6 +40,22 @@ def test_command_help_loads_neither_jax_nor_opencv(command):
     heavy, text = loaded_after([command, "--help"])
     assert heavy == []
     assert f"usage: tempjax {command}" in text
+
+
+def _seconds(argv: list) -> float:
+    start = time.perf_counter()
+    subprocess.run([sys.executable, *argv], capture_output=True, check=True, timeout=120,
+                   env={"PATH": "/usr/bin:/bin", "TEMPJAX_COMPILATION_CACHE": "0"})
+    return time.perf_counter() - start
+
+
+def test_help_is_answered_at_once():
+    # Against a process importing what parsing needs (numpy, argparse), on the same loaded
+    # machine: importing JAX alone takes seconds more.
+    baseline = statistics.median(_seconds(["-c", "import argparse, numpy"]) for _ in range(3))
+    for argv in (["--help"], *([command, "--help"] for command in LIGHT_COMMANDS)):
+        seconds = statistics.median(_seconds(["-m", "tempjax", *argv]) for _ in range(3))
+        assert seconds < baseline + 1.0, (argv, seconds, baseline)
 
 
 def test_help_loads_nothing_heavy_in_the_process():
