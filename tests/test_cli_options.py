@@ -36,6 +36,21 @@ def test_a_boolean_that_is_none_of_them(capsys):
         model_from_args(args)
 
 
+@pytest.mark.parametrize("value", ["1e300", "16777217", "0", "-1", "nan", "inf", "x"])
+@pytest.mark.parametrize("argv", [["evaluate", "set", "--out", "o"],
+                                  ["features", "evolve", "set", "--generations", "1", "--out",
+                                   "p.npz"]])
+def test_pixel_distances_beyond_float32_pixels_are_refused(capsys, argv, value):
+    for option in ("--tolerance-px", "--tolerance"):
+        with pytest.raises(SystemExit) as caught:
+            build_parser(argv[0]).parse_args([*argv, option, value])
+        assert caught.value.code == 2
+        assert (f"argument {option}: {value!r} is not a distance in pixels in (0, 16777216]"
+                in capsys.readouterr().err)
+    assert build_parser(argv[0]).parse_args([*argv, "--tolerance-px", "16777216"]
+                                            ).tolerance_px == 2**24
+
+
 # (command line with the old spelling, the same with the new one, the old spelling, the attribute)
 ALIASES = [
     (["demo", "--no-progress"], ["demo", "--quiet"], "--no-progress", "no_progress"),

@@ -61,9 +61,26 @@ def add_cache(parser) -> None:
                         help="compute features afresh, write no cache")
 
 
+# Pixel distances are float32 in the kernels: beyond 2**24 px they lose whole pixels (and 1e39
+# would be inf).
+PIXELS_MAX = float(1 << 24)
+
+
+def pixels(text: str) -> float:
+    """A distance in pixels: a number in (0, 2**24]."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not 0.0 < value <= PIXELS_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a distance in pixels in (0, "
+                                         f"{PIXELS_MAX:.0f}] (2**24)")
+    return value
+
+
 def add_pixels(parser, name: str, default: float, help: str, *old: str) -> argparse.Action:
     """A distance in pixels, `--NAME-px PX`, with `old` spellings kept as aliases."""
-    action = parser.add_argument(f"--{name}-px", type=float, default=default, metavar="PX",
+    action = parser.add_argument(f"--{name}-px", type=pixels, default=default, metavar="PX",
                                  help=f"{help} (default: {default:g})")
     alias(parser, action, *old)
     return action
