@@ -44,8 +44,10 @@ def enable() -> Path | None:
         return None
     target = folder()
     try:
-        for path in (target.parent, target):
-            path.mkdir(mode=0o700, exist_ok=True)
+        # The folders above tempjax's (~/.cache on a fresh install) are made as `mkdir -p`
+        # makes them; tempjax's own are the user's alone.
+        target.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        target.mkdir(mode=0o700, exist_ok=True)
         check_private(target)
     except (OSError, ValueError) as error:
         warnings.warn(f"tempjax runs without JAX's persistent compilation cache: {error} (set "

@@ -69,6 +69,15 @@ def test_a_second_process_compiles_nothing(cache, first):
     assert second["scores"] == first["scores"]
 
 
+def test_a_fresh_home_gets_a_cache(cache):
+    # No ~/.cache yet (a new user, a fresh container): the folders are made.
+    result = run(FIT_AND_PREDICT, cache, TEMPJAX_CACHE="")
+    folder = cache / "home" / ".cache" / "tempjax" / "xla"
+    assert result["folder"] == str(folder) and result["warnings"] == []
+    assert entries(folder)
+    assert oct(folder.parent.stat().st_mode & 0o777) == oct(0o700)
+
+
 def test_a_damaged_entry_is_compiled_again(cache):
     first = run(FIT_AND_PREDICT, cache)
     for path in entries(cache / "tempjax" / "xla"):
