@@ -49,6 +49,9 @@ def test_pixel_distances_beyond_float32_pixels_are_refused(capsys, argv, value):
                 in capsys.readouterr().err)
     assert build_parser(argv[0]).parse_args([*argv, "--tolerance-px", "16777216"]
                                             ).tolerance_px == 2**24
+    with pytest.raises(SystemExit):
+        build_parser("features").parse_args(["features", "benchmark", "set", "--error-px", value])
+    assert f"argument --error-px: {value!r} is not a distance in pixels" in capsys.readouterr().err
 
 
 # (command line with the old spelling, the same with the new one, the old spelling, the attribute)

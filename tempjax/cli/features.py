@@ -37,7 +37,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     bench.add_argument("--features", default="1600", metavar="LIST",
                        help="features per image, comma-separated, e.g. 100,200,400,800,1600 "
                             "(default: 1600)")
-    bench.add_argument("--error-px", type=float, default=35.0, metavar="PX",
+    bench.add_argument("--error-px", type=_options.pixels, default=35.0, metavar="PX",
                        help="a heading further than PX from the truth is an error (default: 35)")
     bench.add_argument("--out", default=None, metavar="DIR",
                        help="folder for benchmark.csv and benchmark.png (default: none written)")
