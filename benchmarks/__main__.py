@@ -88,7 +88,7 @@ def _progress(name: str, sizes: list, repeats: int):
 def run(args) -> int:
     rows = []
     for name in args.names or BENCHMARKS:
-        module = importlib.import_module(f"benchmarks.bench_{name}")
+        module = importlib.import_module(f"benchmarks.bench_{name.replace('-', '_')}")
         with _progress(name, args.sizes, args.repeats):
             found = module.run(args.sizes, args.repeats)
         # Each benchmark's table as soon as it is measured, not all of them at the end.
