@@ -11,9 +11,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-# Minimax coefficients of sin and cos on [-pi/4, pi/4] (Cephes sinf/cosf, float32 accurate).
-_SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
-_COS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+# Minimax coefficients of cos and of sin(x) / x in x^2 on [-1.02 pi, 1.02 pi] (a little past pi,
+# where a reduced angle may land): approximation errors 1.4e-8 and 7.7e-8, below float32 rounding.
+_COS = (1.0, -0.49999985, 0.04166645, -0.001388763, 2.476617e-05, -2.7042876e-07, 1.7114207e-09)
+_SIN = (0.99999994, -0.16666612, 0.008332706, -0.00019814892, 2.7053175e-06, -2.0542462e-08)
 
 
 class PeriodTable(NamedTuple):
@@ -48,23 +49,38 @@ def reduced_angle(offsets, table: PeriodTable):
     table.
 
     `turns * whole` is an exact float32 product while it stays below 2**24, so the remainder is
-    exact for integer periods; the fractional part of a period adds one small, accurate correction.
+    exact for integer periods; the fractional part of a period adds one small, accurate correction
+    (left out where the table's periods are all integers).
     """
-    turns = jnp.floor(offsets * table.inverse + 0.5)
-    rest = (offsets - turns * table.whole) - turns * table.fraction
+    turns = jnp.round(offsets * table.inverse)
+    rest = offsets - turns * table.whole
+    if not (isinstance(table.fraction, np.ndarray) and not table.fraction.any()):
+        rest = rest - turns * table.fraction
     return rest * table.frequency
 
 
-def unit_phasor(angle):
-    """(cos, sin) of angles in about [-pi, pi], to ~1e-6.
+def cosine(angle):
+    """cos of angles in about [-pi, pi], to ~5e-7: one polynomial in angle^2."""
+    return _horner(_COS, angle * angle)
 
-    Polynomials on a quarter of the angle, squared twice as complex numbers: the XLA CPU sin and cos
-    cost about four times as much and the kernels evaluate one phasor per observation and period.
+
+def sine(angle):
+    """sin of angles in about [-pi, pi], to ~7e-7: angle times one polynomial in angle^2."""
+    return angle * _horner(_SIN, angle * angle)
+
+
+def unit_phasor(angle):
+    """(cos, sin) of angles in about [-pi, pi], to ~7e-7 (the square of the angle is shared).
+
+    Separate polynomials rather than a joint recurrence, so that a kernel needing only one of them
+    (XLA evaluates every output of a fusion on its own) pays for that one alone; XLA's CPU sin and
+    cos cost several times as much, and the kernels evaluate one phasor per observation and period.
     """
-    x = angle * 0.25
-    z = x * x
-    sin = x + x * z * (_SIN[0] + z * (_SIN[1] + z * _SIN[2]))
-    cos = 1.0 - 0.5 * z + z * z * (_COS[0] + z * (_COS[1] + z * _COS[2]))
-    for _ in range(2):
-        cos, sin = cos * cos - sin * sin, 2.0 * cos * sin
-    return cos, sin
+    return cosine(angle), sine(angle)
+
+
+def _horner(coefficients, x):
+    value = coefficients[-1]
+    for coefficient in coefficients[-2::-1]:
+        value = value * x + coefficient
+    return value

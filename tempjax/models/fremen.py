@@ -9,15 +9,18 @@ batch result: n, sum x, and per period sum x e^{jwt} and sum e^{jwt}, with times
 state's exact integer reference. Phases are reduced modulo each period before any float32
 trigonometry (tempjax._phase), so epoch clocks lose nothing.
 
-Kernels: a tile is a set of feature rows that share one row of times. Map layout: up to 256
-features of one local map, whose phasors [K, T] are computed once and enter a [2K, T] x
-[T, features] product (periods-major, so every later stage runs along contiguous features); a
-feature never matched needs no tile row at all. The sums e^{jwt} come from one more row of the same
-product (the tile's mask), or, where every feature needs them (`update`), once per map. Event
-layout: a single feature, one phasor per observation and period.
-Batches of tiles run inside one compiled loop, so no [F, T, K] array ever exists, and the
-memory-lean `fremen_fit_predict` / `fremen_components(model, history)` keep only the selected
-components of every tile, never the [F, K] statistics.
+Kernels. Map layout: a tile is up to 256 features of one local map, whose phasors [K, T] are
+computed once and enter a [2K, T] x [T, features] product (periods-major, so every later stage
+runs along contiguous features); a feature never matched needs no tile row at all. The sums
+e^{jwt} come from one more row of the same product (the tile's mask), or, where every feature
+needs them (`update`), once per map. Event layout: every feature has its own times, so there is
+one phasor per observation and period; a block of 256 features accumulates its sums [K, 256]
+over its observations, a few at a time, in registers and the L2 cache (`_event_sums`). The lean
+fit weighs each observation by x - p0, so one cos and one sin per observation and period give c;
+`update` keeps the signal and the balance sums apart (two of each).
+Batches of tiles or blocks run inside one compiled loop, so no [F, T, K] array ever exists, and
+the memory-lean `fremen_fit_predict` / `fremen_components(model, history)` keep only the selected
+components of every tile or block, never the [F, K] statistics.
 """
 from __future__ import annotations
 
@@ -31,7 +34,8 @@ import numpy as np
 from jax import lax
 
 from .. import _checks
-from .._phase import PeriodTable, period_table, reduced_angle, take, unit_phasor
+from .._phase import (PeriodTable, cosine, period_table, reduced_angle, sine, take,
+                     unit_phasor)
 from .._time import bucket
 from ..history import History, Observations
 from .base import (ModelState, TemporalModel, _slice_scores,
@@ -56,6 +60,11 @@ _TIME_BLOCK = 256
 _BATCH_ROWS = 1024
 _MAX_TILE_FEATURES = 256
 _FEATURE_BLOCK = 2048
+# Event layout: features per block and observations per step of its loop. A block's sums
+# (2 or 4 x [K, 256] float32) stay in the L2 cache; each step's fusions evaluate 8 observations'
+# phasors in registers.
+_EVENT_FEATURES = 256
+_EVENT_STEPS = 8
 # The largest order and number of candidate periods for which _strongest streams over the periods
 # instead of calling lax.top_k: the loop is unrolled, and its size adds to the compile time
 # (about a second for order 2 of 84 periods).
@@ -253,10 +262,12 @@ class _Engine:
     def update(self, stats: FremenStats, obs: Observations) -> FremenStats:
         count, positives = _counts(obs)
         if obs.group is None:
-            def rows(members, signal, balance):
-                signal = jnp.moveaxis(signal, -1, 1)
-                return signal, jnp.broadcast_to(balance[:, None], signal.shape)
-            signal, balance = _tile_spectra(obs, self.table, rows)
+            def weights(members, states, valid):
+                return jnp.stack([states == 1, valid]).astype(jnp.float32)
+
+            def rows(members, sums):  # [2, 2, K, B] -> signal, balance [B, 2, K]
+                return jnp.moveaxis(sums[0], -1, 0), jnp.moveaxis(sums[1], -1, 0)
+            signal, balance = _event_spectra(obs, self.table, weights, rows)
         else:
             # A feature never matched adds nothing to its signal sums: it needs no tile row.
             map_balance = _map_balance(obs, self.table)
@@ -273,7 +284,10 @@ class _Engine:
     # Stages --------------------------------------------------------------------------------------
 
     def components(self, stats: FremenStats) -> _Fitted:
-        return _blocks(lambda s: _select(*_columns(s), self.order), stats)
+        def kept(s):
+            mean, scale, signal, balance = _columns(s)
+            return _select(mean, _coefficients(mean, scale, signal, balance), self.order)
+        return _blocks(kept, stats)
 
     def spectrum(self, stats: FremenStats) -> _Fitted:
         def everything(s):
@@ -300,15 +314,25 @@ class _Engine:
         varying = (positives > 0) & (positives < count)
 
         mean, scale = _factors(count, positives)
+        # An empty tile or block slot (member F) reads the last feature's factors; it is unused.
+        if obs.group is None:
+            def weights(members, states, valid):  # x - p0 at the valid observations: [1, B, T]
+                centre = jnp.take(mean, members, mode="clip")[:, None]
+                return jnp.where(valid, (states == 1) - centre, 0.0)[None]
 
-        def kept(members, signal, balance):
-            # An empty tile slot (member F) reads the last feature's factors; its row is unused.
-            return _select(jnp.take(mean, members, mode="clip"),
-                           jnp.take(scale, members, mode="clip"), signal, balance[..., None],
-                           self.order)
+            def kept(members, sums):
+                return _select(jnp.take(mean, members, mode="clip"),
+                               sums[0] * jnp.take(scale, members, mode="clip"), self.order)
+            fitted = _event_spectra(obs, self.table, weights, kept, varying)
+        else:
+            def kept(members, signal, balance):
+                member_mean = jnp.take(mean, members, mode="clip")
+                coefficients = _coefficients(member_mean, jnp.take(scale, members, mode="clip"),
+                                             signal, balance[..., None])
+                return _select(member_mean, coefficients, self.order)
 
-        # The balance sums of a tile's row come from the same products as its features' sums.
-        fitted = _tile_spectra(obs, self.table, kept, varying)
+            # The balance sums of a tile's row come from the same products as its features' sums.
+            fitted = _tile_spectra(obs, self.table, kept, varying)
         longest = jnp.arange(self.order, dtype=jnp.int32)  # where every |c| ties at 0
         return _Fitted(mean, jnp.where(varying[:, None], fitted.index, longest),
                        fitted.coefficients)
@@ -391,8 +415,8 @@ def _factors(count, positives):
 
 
 def _columns(stats: FremenStats):
-    """A block of stored statistics ([B], [B, 2, K]) as the arguments of _select (features last):
-    mean, scale [B], signal, balance [2, K, B]."""
+    """A block of stored statistics ([B], [B, 2, K]) as the arguments of _coefficients (features
+    last): mean, scale [B], signal, balance [2, K, B]."""
     return (*_factors(stats.count, stats.positives), jnp.moveaxis(stats.signal, 0, -1),
             jnp.moveaxis(stats.balance, 0, -1))
 
@@ -409,13 +433,11 @@ def _coefficients(mean, scale, signal, balance):
     return (signal - mean * balance) * scale
 
 
-def _select(mean, scale, signal, balance, order: int) -> _Fitted:
+def _select(mean, coefficients, order: int) -> _Fitted:
     """The `order` components of largest |c|, the lower index (the longer period) first among
-    equal amplitudes, from the sums of C features in the features-last layout (mean, scale
-    [..., C] from _factors, signal [..., 2, K, C], balance broadcastable to it), which keeps every
-    stage contiguous across features. Returns mean [..., C], index [..., C, J], coefficients
-    [..., C, 2, J]."""
-    coefficients = _coefficients(mean, scale, signal, balance)
+    equal amplitudes, of C features in the features-last layout (mean [..., C], coefficients c
+    [..., 2, K, C]), which keeps every stage contiguous across features. Returns mean [..., C],
+    index [..., C, J], coefficients [..., C, 2, J]."""
     amplitude = jnp.sqrt(coefficients[..., 0, :, :] ** 2 + coefficients[..., 1, :, :] ** 2)
     index = _strongest(amplitude, order)
     kept = jnp.take_along_axis(coefficients, index[..., None, :, :], axis=-2)
@@ -492,22 +514,8 @@ class _Tiles(NamedTuple):
 
 
 def _tiles(obs: Observations, active) -> _Tiles:
-    """Tiles of the features where `active` [F] is True (None: all)."""
+    """Map layout: tiles of the features where `active` [F] is True (None: all)."""
     features, steps = obs.states.shape
-    if obs.group is None:
-        per_batch = max(1, min(features, _BATCH_ROWS // 4 // min(steps, _TIME_BLOCK)))
-        batches = -(-features // per_batch)
-        rows = jnp.arange(batches * per_batch, dtype=jnp.int32)
-        if active is None:
-            return _Tiles(rows.reshape(batches, per_batch, 1), rows.reshape(batches, per_batch),
-                          batches, None)
-        order = _stable_order((~active).astype(jnp.int32), 1)            # active features first
-        count = jnp.sum(active, dtype=jnp.int32)
-        members = jnp.where(rows < count, jnp.pad(order, (0, len(rows) - features)), features)
-        slot = jnp.zeros(features, jnp.int32).at[order].set(jnp.arange(features, dtype=jnp.int32))
-        slot = jnp.where(active, slot, len(rows))
-        return _Tiles(members.reshape(batches, per_batch, 1), members.reshape(batches, per_batch),
-                      -(-count // per_batch), slot)
     maps = obs.mask.shape[0]
     # Features per tile: about the mean number per map, so tiles are mostly full.
     width = 1 << max(0, min((features // maps).bit_length() - 1,
@@ -550,14 +558,14 @@ def _stable_order(key, largest: int):
 
 def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
                   map_balance=None):
-    """function(members [N, C], signal [N, 2, K, C], balance [N, 2, K]) -> pytree of [N, C, ...],
-    for the active features grouped into tiles, a batch of tiles at a time in one compiled loop
-    (batches without features are skipped). Returns the pytree as [F, ...] arrays in feature order,
-    zero for inactive features.
+    """Map layout: function(members [N, C], signal [N, 2, K, C], balance [N, 2, K]) -> pytree of
+    [N, C, ...], for the active features grouped into tiles, a batch of tiles at a time in one
+    compiled loop (batches without features are skipped). Returns the pytree as [F, ...] arrays in
+    feature order, zero for inactive features.
 
     signal is sum x e^{jwt} of each feature; balance is sum e^{jwt} of the tile's times: from the
     tile's mask row, one more row of the product, or `map_balance` [G, 2, K] of the tile's map
-    where given (map layout).
+    where given.
     """
     tiles = _tiles(obs, active)
 
@@ -572,8 +580,47 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
             return function(members, sums[..., :-1], sums[..., -1])
         return function(members, _spectral_sums(signal, times, table), map_balance[rows])
 
-    # Only the batches that hold features run (a loop of `used` steps); the rest stay zero.
-    batches = tiles.members.shape[0]
+    return _batches(compute, tiles.members.shape[0], tiles.used, tiles.slot,
+                    obs.states.shape[0], 2)
+
+
+def _event_spectra(obs: Observations, table: PeriodTable, weights, function, active=None):
+    """Event layout: function(members [B], sums [R, 2, K, B]) -> pytree of [B, ...] for the
+    active features (None: all) in blocks of B, a block at a time in one compiled loop (blocks
+    without active features are skipped). sums[r] = sum_t w_r (cos, sin)(w_k t) with the weights
+    weights(members [B], states [B, T], valid [B, T]) -> [R, B, T] (0 where not valid). Returns the
+    pytree as [F, ...] arrays in feature order, zero for inactive features."""
+    features = obs.states.shape[0]
+    block = min(features, _EVENT_FEATURES)
+    blocks = -(-features // block)
+    rows = jnp.arange(blocks * block, dtype=jnp.int32)
+    if active is None:
+        members, used, slot = jnp.where(rows < features, rows, features), blocks, None
+    else:
+        order = _stable_order((~active).astype(jnp.int32), 1)            # active features first
+        count = jnp.sum(active, dtype=jnp.int32)
+        members = jnp.where(rows < count, jnp.pad(order, (0, len(rows) - features)), features)
+        slot = jnp.zeros(features, jnp.int32).at[order].set(jnp.arange(features, dtype=jnp.int32))
+        slot = jnp.where(active, slot, len(rows))
+        used = -(-count // block)
+    members = members.reshape(blocks, block)
+
+    def compute(i):
+        rows = members[i]
+        valid = _gather(obs.mask, rows)                                    # [B, T]
+        w = weights(rows, _gather(obs.states, rows), valid)
+        return function(rows, _event_sums(_gather(obs.times, rows).T, jnp.swapaxes(w, 1, 2),
+                                          jnp.max(jnp.where(valid, jnp.arange(valid.shape[1]) + 1,
+                                                            0)), table))
+
+    return _batches(compute, blocks, used, slot, features, 1)
+
+
+def _batches(compute, batches: int, used, slot, features: int, lead: int):
+    """compute(i) for i < `used` of `batches` in one compiled loop (the others stay zero): a
+    pytree whose leaves have `lead` axes of feature slots, returned as [F, ...] leaves in feature
+    order (slot [F]: every feature's position among the slots, past the end for none; None: the
+    slots are the features in order)."""
     empty = jax.tree_util.tree_map(lambda a: jnp.zeros((batches,) + a.shape, a.dtype),
                                    jax.eval_shape(compute, 0))
 
@@ -581,12 +628,12 @@ def _tile_spectra(obs: Observations, table: PeriodTable, function, active=None,
         return jax.tree_util.tree_map(lambda whole, part: whole.at[i].set(part), stacked,
                                       compute(i))
 
-    stacked = lax.fori_loop(0, tiles.used, batch, empty)
-    features = obs.states.shape[0]
+    stacked = lax.fori_loop(0, used, batch, empty)
 
     def in_feature_order(a):
-        a = a.reshape((int(np.prod(a.shape[:3])),) + a.shape[3:])  # explicit: [..., 0] at order 0
-        return a[:features] if tiles.slot is None else _gather(a, tiles.slot)
+        # explicit shape: [..., 0] leaves at order 0
+        a = a.reshape((int(np.prod(a.shape[:lead + 1])),) + a.shape[lead + 1:])
+        return a[:features] if slot is None else _gather(a, slot)
 
     return jax.tree_util.tree_map(in_feature_order, stacked)
 
@@ -638,6 +685,41 @@ def _spectral_sums(weights, times, table: PeriodTable):
                               jnp.zeros((weights.shape[0], 2 * len(table.whole), weights.shape[1]),
                                         jnp.float32))
     return total.reshape((total.shape[0], 2, -1, total.shape[-1]))
+
+
+def _event_sums(times, weights, steps, table: PeriodTable):
+    """sum_t weights[r, t, b] (cos, sin)(w_k times[t, b]) -> [R, 2, K, B] over the first `steps`
+    (traced) of the T observations of B features (times [T, B]; weights 0 where not valid).
+
+    One loop step adds _EVENT_STEPS observations to 2R sums [K, B]. Each sum is its own loop
+    carry, so that each of its fusions evaluates one polynomial (cos or sin) per observation and
+    period (XLA evaluates every output of a fusion on its own). The next step's observations are
+    sliced into the carry ahead of it: a slice fused into the phasor fusions keeps LLVM from
+    vectorising them.
+    """
+    per_step = _EVENT_STEPS
+    padding = -times.shape[0] % per_step
+    if padding:
+        times = jnp.pad(times, ((0, padding), (0, 0)))
+        weights = jnp.pad(weights, ((0, 0), (0, padding), (0, 0)))
+    column = PeriodTable(*(np.asarray(field)[:, None] for field in table))   # [K, 1]
+
+    def observations(i):
+        return (lax.dynamic_slice_in_dim(times, i * per_step, per_step, 0),
+                lax.dynamic_slice_in_dim(weights, i * per_step, per_step, 1))
+
+    def step(i, carry):
+        sums, (t, w) = carry
+        angles = [reduced_angle(t[j], column) for j in range(per_step)]    # [K, B] each
+        sums = tuple(total + sum(w[r // 2, j] * (cosine if r % 2 == 0 else sine)(angle)
+                                 for j, angle in enumerate(angles))
+                     for r, total in enumerate(sums))
+        return sums, observations(i + 1)
+
+    zero = jnp.zeros((len(table.whole), times.shape[1]), jnp.float32)
+    sums, _ = lax.fori_loop(0, -(-steps // per_step), step,
+                            ((zero,) * (2 * weights.shape[0]), observations(0)))
+    return jnp.stack(sums).reshape((weights.shape[0], 2) + zero.shape)
 
 
 # -- host-side checks ----------------------------------------------------------------------------
