@@ -9,6 +9,15 @@ most `NUMPY_FEATURES` features and scaled linearly (its cost is linear in the nu
 `fit/maps vs numpy matmul` compares the same fit with numpy doing one BLAS matrix product per map
 instead (float64, both cores), a far stronger baseline than the vectorised formula.
 
+`c_rows(features)` times the original algorithm in C against the event-layout fit + predict: per
+feature, one cosf and one sinf per observation and period feeding four sums (CFrelement::add), the
+amplitudes, phases and sort of the components (CFrelement::update) and the estimate loop over the
+prediction times (CFrelement::estimate), on the same uint32 epoch times (prediction times
+truncated to whole seconds). `cc -O2` compiles it into a temporary folder at benchmark time (the
+row is skipped, with the reason printed, without a compiler). Each repeat runs C once and then each
+tempjax call once, so both see the same background load: tempjax on one thread (a subprocess pinned
+to one core with `taskset -c 0`, XLA's thread pool off), and on every core in this process.
+
 `memory_row(features)` runs, in a fresh process, a map-layout fit + predict of that many features
 by `tj.models.fremen_fit_predict` and by `tj.fit` + `model.predict`, and reports the peak resident
 memory above the process's memory with the history loaded, against the history's own bytes.
@@ -18,8 +27,11 @@ Run: python -m benchmarks fremen --sizes 1e4,1e5,1e6
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import jax
@@ -57,7 +69,7 @@ def run(sizes, repeats) -> list[Row]:
     for features in sizes:
         for layout in ("maps", "events"):
             history = make_history(features, layout)
-            queries = history.times[history.mask].max() + np.linspace(0, 7 * 86400, QUERIES)
+            queries = _queries(history)
             numpy_history = _subset(history, min(features, NUMPY_FEATURES))
             scale = features / numpy_history.num_features
             numpy_runs = max(1, min(repeats, 3))
@@ -108,6 +120,7 @@ def run(sizes, repeats) -> list[Row]:
                              numpy_both, scale, {**note, "queries": QUERIES,
                                                  "path": "tj.models.fremen_fit_predict"}))
             del state, history
+        rows += c_rows(features, repeats)
         if features == max(sizes):
             rows.append(memory_row(features))
     return rows
@@ -194,6 +207,172 @@ def _subset(history: tj.History, features: int) -> tj.History:
                       obs.group[chosen])
 
 
+# -- the original algorithm in C, one thread -------------------------------------------------------
+
+C_SOURCE = r"""
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+
+typedef struct { float amplitude, phase, period; } component;
+
+static int stronger(const void *a, const void *b) {
+    float x = ((const component *)a)->amplitude, y = ((const component *)b)->amplitude;
+    return (x < y) - (x > y);
+}
+
+static double now(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return t.tv_sec + 1e-9 * t.tv_nsec;
+}
+
+/* argv: F T K Q order data-file; prints the seconds of one fit + predict of every feature. */
+int main(int argc, char **argv) {
+    if (argc != 7) return 2;
+    long F = atol(argv[1]), T = atol(argv[2]), K = atol(argv[3]), Q = atol(argv[4]);
+    int order = atoi(argv[5]);
+    FILE *file = fopen(argv[6], "rb");
+    uint32_t *times = malloc(F * T * 4), *queries = malloc(Q * 4);
+    float *states = malloc(F * T * 4), *periods = malloc(K * 4), *probs = malloc(F * Q * 4);
+    float *sums = malloc(4 * K * 4);
+    component *spectrum = malloc(K * sizeof(component));
+    if (file == NULL || fread(times, 4, F * T, file) != (size_t)(F * T)
+        || fread(states, 4, F * T, file) != (size_t)(F * T)
+        || fread(periods, 4, K, file) != (size_t)K || fread(queries, 4, Q, file) != (size_t)Q)
+        return 3;
+    fclose(file);
+    double start = now();
+    for (long f = 0; f < F; f++) {
+        const uint32_t *t = times + f * T;
+        const float *x = states + f * T;
+        float gain = 0;
+        for (long k = 0; k < 4 * K; k++) sums[k] = 0;
+        for (long j = 0; j < T; j++) gain += x[j];
+        gain /= T;
+        for (long j = 0; j < T; j++)
+            for (long k = 0; k < K; k++) {
+                float angle = 2 * M_PI * (float)t[j] / periods[k];
+                float c = cosf(angle), s = sinf(angle);
+                sums[4 * k] += x[j] * c;
+                sums[4 * k + 1] += x[j] * s;
+                sums[4 * k + 2] += gain * c;
+                sums[4 * k + 3] += gain * s;
+            }
+        for (long k = 0; k < K; k++) {
+            float re = sums[4 * k] - sums[4 * k + 2], im = sums[4 * k + 1] - sums[4 * k + 3];
+            spectrum[k].amplitude = sqrtf(re * re + im * im) / T;
+            spectrum[k].phase = atan2f(im, re);
+            spectrum[k].period = periods[k];
+        }
+        qsort(spectrum, K, sizeof(component), stronger);
+        for (long q = 0; q < Q; q++) {
+            float time = queries[q], estimate = gain;
+            for (int i = 0; i < order; i++)
+                estimate += 2 * spectrum[i].amplitude *
+                            cosf(time / spectrum[i].period * 2 * M_PI - spectrum[i].phase);
+            probs[f * Q + q] = estimate < 0.01f ? 0.01f : estimate > 0.99f ? 0.99f : estimate;
+        }
+    }
+    double seconds = now() - start;
+    double total = 0;  /* read every prediction, so that none of the work can be left out */
+    for (long i = 0; i < F * Q; i++) total += probs[i];
+    printf("%.9f %.6f\n", seconds, total);
+    return 0;
+}
+"""
+ONE_THREAD_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def c_rows(features: int, repeats: int) -> list[Row]:
+    """Event-layout fit + predict (both ways) against the original algorithm in C, tempjax on one
+    thread and on every core; [] with a printed reason where C cannot be compiled or run."""
+    compiler = shutil.which("cc")
+    if compiler is None:
+        print("fremen: C rows skipped: no `cc` compiler on PATH", file=sys.stderr)
+        return []
+    with tempfile.TemporaryDirectory() as folder:
+        binary, data = os.path.join(folder, "fremen"), os.path.join(folder, "data.bin")
+        built = subprocess.run([compiler, "-O2", "-o", binary, "-x", "c", "-", "-lm"],
+                               input=C_SOURCE, capture_output=True, text=True)
+        if built.returncode:
+            print(f"fremen: C rows skipped: `cc -O2` failed: {built.stderr.strip()}",
+                  file=sys.stderr)
+            return []
+        _write_c_inputs(data, features)
+        command = [binary, str(features), str(STEPS), str(len(_periods())), str(QUERIES),
+                   str(ORDER), data]
+        pinned = shutil.which("taskset") is not None
+        child = ([shutil.which("taskset"), "-c", "0"] if pinned else []) + [
+            sys.executable, "-m", "benchmarks.bench_fremen", "one_thread", str(features),
+            str(repeats), *command]
+        environment = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " "
+                                                   + ONE_THREAD_FLAGS).strip()}
+        output = subprocess.run(child, check=True, capture_output=True, text=True,
+                                env=environment)
+        one_thread = json.loads(output.stdout.splitlines()[-1])
+        every_core = _against_c(command, features, repeats)
+    rows = []
+    for threads, result in (("1 thread", one_thread), ("every core", every_core)):
+        for way in ("fit+predict", "fit_predict"):
+            notes = {"layout": "events", "queries": QUERIES, "periods": len(_periods()),
+                     "order": ORDER, "baseline": "original FreMEn algorithm in C, cc -O2, one "
+                     "thread (the numpy columns)", "tempjax_threads": threads,
+                     "pinned_to_one_core": pinned and threads == "1 thread",
+                     "c_ns_per_observation_period": 1e9 * median(result["c"])
+                     / (features * STEPS * len(_periods())),
+                     "tempjax_ns_per_observation_period": 1e9 * median(result[way])
+                     / (features * STEPS * len(_periods()))}
+            rows.append(Row("fremen", f"{way}/events vs C ({threads})", features, STEPS,
+                            result[f"{way}_compile"], median(result[way]), median(result["c"]),
+                            result[way], result["c"], notes))
+    return rows
+
+
+def _periods() -> np.ndarray:
+    return np.asarray(tj.models.fremen(order=ORDER).params["periods"])
+
+
+def _queries(history: tj.History) -> np.ndarray:
+    return history.times[history.mask].max() + np.linspace(0, 7 * 86400, QUERIES)
+
+
+def _write_c_inputs(path: str, features: int) -> None:
+    """The event history of `run` as the C program reads it: uint32 times [F, T], float32 states
+    [F, T] (1 for +1, else 0), float32 periods [K], uint32 prediction times [Q]."""
+    history = make_history(features, "events")
+    with open(path, "wb") as file:
+        history.times.astype(np.uint32).tofile(file)
+        (history.observations().states == 1).astype(np.float32).tofile(file)
+        _periods().astype(np.float32).tofile(file)
+        _queries(history).astype(np.uint32).tofile(file)
+
+
+def _against_c(command, features: int, repeats: int) -> dict:
+    """Seconds of the C program and of both tempjax fit + predict calls, one run of each per
+    repeat (C's own timing, without its start and its reading of the inputs)."""
+    history = make_history(features, "events")
+    queries = _queries(history)
+    model = tj.models.fremen(order=ORDER)
+    calls = {"fit+predict": lambda: model.predict(tj.fit(model, history), queries),
+             "fit_predict": lambda: tj.models.fremen_fit_predict(model, history, queries)}
+    result = {"c": []}
+    for way, call in calls.items():
+        start = time.perf_counter()
+        jax.block_until_ready(call())
+        result[f"{way}_compile"], result[way] = time.perf_counter() - start, []
+    for _ in range(repeats):
+        output = subprocess.run(command, check=True, capture_output=True, text=True)
+        result["c"].append(float(output.stdout.split()[0]))
+        for way, call in calls.items():
+            start = time.perf_counter()
+            jax.block_until_ready(call())
+            result[way].append(time.perf_counter() - start)
+    return result
+
+
 # -- peak memory --------------------------------------------------------------------------------
 
 
@@ -257,4 +436,7 @@ def _measure(way: str, features: int) -> dict:
     return result
 
 if __name__ == "__main__":
-    print(json.dumps(_measure(sys.argv[1], int(float(sys.argv[2])))))
+    if sys.argv[1] == "one_thread":  # features repeats C-command...
+        print(json.dumps(_against_c(sys.argv[4:], int(sys.argv[2]), int(sys.argv[3]))))
+    else:
+        print(json.dumps(_measure(sys.argv[1], int(float(sys.argv[2])))))

@@ -337,3 +337,52 @@ def test_bad_use_of_the_extras_raises():
         tj.models.fremen(order=3, periods=[3600, 7200])
     with pytest.raises(TypeError, match="clip"):
         tj.models.fremen(clip=0.5)
+
+
+@pytest.mark.parametrize("period", [1e39, 2.0 ** 31 + 1, 0.5])
+def test_periods_outside_the_supported_range_are_refused(period):
+    # 1e39 s has no float32 constants (its 2 pi / P would be 0, its period inf: NaN predictions).
+    with pytest.raises(ValueError, match=r"periods\[1\] = .* outside the supported range "
+                                         r"\[1, 2\*\*31\] s"):
+        tj.models.fremen(periods=[86400.0, period])
+
+
+def _daily_history(features=8, days=14):
+    rng = np.random.default_rng(5)
+    times = np.sort(rng.integers(0, days * 86400, (features, 400)), axis=1) + EPOCH
+    hours = (times % 86400) / 3600
+    states = np.where(rng.random(times.shape) < 0.5 + 0.4 * np.cos(2 * np.pi * hours / 24), 1, -1)
+    return tj.History.from_events(times, states), times, states
+
+
+def test_predictions_far_from_the_reference_follow_the_day():
+    """2**30 s (34 years) after the reference, float32 offsets are 128 s apart; their phases are
+    reduced exactly, so the predictions over a day are those of the float64 formula at the
+    rounded times, not noise."""
+    history, times, states = _daily_history()
+    model = tj.models.fremen(order=2)
+    state = tj.fit(model, history)
+    queries = state.reference + 2 ** 30 + np.arange(0, 86400, 1800)
+    actual = np.asarray(model.predict(state, queries))
+    rounded = (queries - state.reference).astype(np.float32).astype(np.float64)
+    expected = oracle((times - state.reference).astype(np.float64), states,
+                      np.ones(times.shape, bool), fremen_module.default_periods(604800), 2,
+                      rounded)
+    # The remainder of a product above 2**24 s rounds by up to 64 s: 5e-3 rad of a day.
+    np.testing.assert_allclose(actual, expected, atol=5e-3)
+    hours = (queries % 86400) / 3600
+    pattern = np.cos(2 * np.pi * hours / 24)
+    assert (actual.max(axis=1) - actual.min(axis=1)).min() > 0.4
+    # The daily component dominates (the second one fits noise).
+    assert all(np.corrcoef(row, pattern)[0, 1] > 0.85 for row in actual)
+
+
+def test_predictions_beyond_the_supported_span_are_refused():
+    history, _, _ = _daily_history(features=2, days=2)
+    model = tj.models.fremen(order=2)
+    state = tj.fit(model, history)
+    far = state.reference + 1e12 + np.arange(0, 86400, 3600.0)
+    with pytest.raises(ValueError, match=r"times\[0\] = .* more than 2\*\*31 s from the reference"):
+        model.predict(state, far)
+    with pytest.raises(ValueError, match=r"times\[0\] = .* more than 2\*\*31 s from the reference"):
+        tj.models.fremen_fit_predict(model, history, far)
