@@ -248,6 +248,9 @@ def test_prediction_times_far_from_the_reference_are_refused_with_the_range():
     (lambda: tj.models.adaptive_histogram(min_observations=2**40),
      r"min_observations = 1099511627776 is outside the supported range \[1, 2147483647\]"),
     (lambda: tj.models.weighted_sum(w=1e39), r"w = 1e\+39 is outside the supported range"),
+    (lambda: tj.models.hypertime(regularization=1e-10),
+     r"regularization = 1e-10 is outside the supported range \[9.53674e-07, 3.40282e\+38\]"),
+    (lambda: tj.models.hypertime(regularization=1e39), r"regularization = 1e\+39 is outside"),
     (lambda: tj.models.weighted_sum(w=1e-50), r"w = 1e-50 is outside the supported range"),
 ])
 def test_parameters_beyond_float32_are_refused_with_the_supported_range(build, match):
@@ -261,6 +264,17 @@ def test_a_weight_of_zero_and_the_largest_float32_weight_are_kept():
         model = tj.models.weighted_sum(w=w)
         np.testing.assert_allclose(np.asarray(model.predict(tj.fit(model, history), 30.0)),
                                    [expected], rtol=1e-6)
+
+
+def test_the_smallest_supported_hypertime_regularization_gives_probabilities():
+    from tempjax.models.hypertime import REGULARIZATION_RANGE
+    history = tj.History.from_events([[0.0, 3600.0, 7200.0, 10800.0], [100.0, 3700.0, 7300.0,
+                                                                       10900.0]],
+                                     [[1, 1, -1, 1], [1, 0, 1, -1]])
+    for regularization in REGULARIZATION_RANGE:
+        model = tj.models.hypertime(regularization=regularization)
+        scores = np.asarray(model.predict(tj.fit(model, history), 20000.0))
+        assert np.all((scores >= 0) & (scores <= 1)), (regularization, scores)
 
 
 def test_the_smallest_supported_tau_keeps_only_the_latest_observation():

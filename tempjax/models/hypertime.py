@@ -65,6 +65,10 @@ _TINY = 1e-30  # floor of weights and counts inside logarithms and divisions
 _AMPLITUDE_ROUNDING = 32 * float(np.finfo(np.float32).eps)
 _HALF_LOG_TAU = 0.5 * math.log(2 * math.pi)
 _EXACT = jax.lax.Precision.HIGHEST  # float32 products (GPUs would round inputs to TF32)
+# The covariances of points on unit circles are O(1), summed in float32: a regularization
+# below a few of their rounding steps leaves them singular or indefinite, and the Cholesky factors
+# NaN (1e-10 did on four observations). Above float32's largest number it is inf.
+REGULARIZATION_RANGE = (8 * float(np.finfo(np.float32).eps), float(np.finfo(np.float32).max))
 
 
 class HypertimeStats(NamedTuple):
@@ -132,7 +136,7 @@ def hypertime(periods=2, components: int = 2, iterations: int = 30, shared: bool
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if not isinstance(shared, (bool, np.bool_)):
         raise TypeError(f"shared must be True or False, got {shared!r}")
-    regularization = _checks.positive("regularization", regularization)
+    regularization = _checks.within("regularization", regularization, *REGULARIZATION_RANGE)
     settings = _Settings(tuple(float(p) for p in candidates), selected, select, components,
                          iterations, bool(shared), regularization)
     params = {"periods": periods if select else settings.periods, "components": components,
@@ -378,7 +382,8 @@ register(ModelSpec(
               "hypertime_shared": {"periods": 1, "components": 1, "shared": True}},
     invalid=({"components": 0}, {"components": -1}, {"periods": 0}, {"periods": -2},
              {"periods": [86400.0, 0.0]}, {"periods": [-3600.0]}, {"periods": []},
-             {"iterations": 0}, {"regularization": 0.0}, {"periods": 85}),
+             {"iterations": 0}, {"regularization": 0.0}, {"regularization": 1e-10},
+             {"regularization": 1e39}, {"periods": 85}),
     # As FreMEn's (fremen.py): float32 offsets of fractional times move the hypertime points of
     # short periods by ~5e-5 when visits are rebased onto another origin.
     tolerance=5e-4))
