@@ -53,6 +53,8 @@ class Experiment(NamedTuple):
     outcomes: [F, Q] bool, matched correctly then. mask: [F, Q] bool, the feature's map was visited.
     scores: {label: [F, Q] numpy}. seconds: {label: fit and predict seconds, compilation included}.
     show_progress: whether the tables' long work shows a progress bar.
+    fitted: {label: (TemporalModel, ModelState)} every model and its state fitted on `train`, for
+        the later tables (their compiled functions are reused); a table fits a model missing here.
     """
 
     route: SimulatedRoute
@@ -67,6 +69,7 @@ class Experiment(NamedTuple):
     scores: dict
     seconds: dict
     show_progress: bool = True
+    fitted: dict | None = None
 
 
 class Table(NamedTuple):
@@ -105,7 +108,8 @@ def run(args) -> int:
     for make_table in TABLES:
         print()
         print(format_table(make_table(experiment)))
-    print(f"\ndemo took {time.perf_counter() - started:.1f} s (JAX compilation included)")
+    print(f"\ndemo took {time.perf_counter() - started:.1f} s (JAX compilation, or loading its "
+          "programs from the persistent compilation cache, included)")
     return 0
 
 
@@ -126,14 +130,19 @@ def prepare(route: SimulatedRoute, train_days: int, entries=MODELS,
     query_times = np.nanmedian(visit_times[:, test_columns], axis=0)
     outcomes = history.states[:, test_columns] == 1
     mask = history.mask[:, test_columns]
-    scores, seconds = {}, {}
-    for entry in progress(entries, desc="fit and predict", enabled=show_progress):
+    scores, seconds, fitted = {}, {}, {}
+    # One model at a time, so that each one's seconds are its own.
+    bar = progress(entries, desc="fit and predict", enabled=show_progress)
+    for entry in bar:
+        bar.set_postfix_str(entry.label)
         started = time.perf_counter()
         model = entry.build()
-        scores[entry.label] = np.asarray(model.predict(fit(model, train), query_times))
+        state = fit(model, train)
+        scores[entry.label] = np.asarray(model.predict(state, query_times))
         seconds[entry.label] = time.perf_counter() - started
+        fitted[entry.label] = (model, state)
     return Experiment(route, list(entries), train_days, split_time, train, test_columns,
-                      query_times, outcomes, mask, scores, seconds, show_progress)
+                      query_times, outcomes, mask, scores, seconds, show_progress, fitted)
 
 
 def model_table(experiment: Experiment) -> Table:
@@ -156,7 +165,8 @@ def model_table(experiment: Experiment) -> Table:
                "top-half precision: share matched correctly among the better-scored half of each "
                f"map at each visit (the share over all features is {base_rate:.3f}); Brier and log "
                "loss for models whose scores are probabilities; fit+predict s: wall time, JAX "
-               "compilation included.",))
+               "compilation (or loading its programs from the persistent compilation cache) "
+               "included.",))
 
 
 def _predictive_metrics(experiment: Experiment, scores, probabilistic: bool) -> list:
@@ -219,13 +229,28 @@ def navigation_table(experiment: Experiment) -> Table:
         ("monte_carlo", value) for value in counts]
     configurations = [strategies.strategy(kind, value) for kind, value in kinds]
     key = jax.random.key(experiment.route.settings["seed"])
-    # The baseline, then each model's configurations in one vmapped replay.
+    # The baseline, then each model's configurations, a kind (three of them) per vmapped replay:
+    # one compiled replay per model serves its three, and the progress bar moves with each.
+    chunk = len(QUANTILES)
     runs = [(experiment.entries[0], [strategies.strategy("all")])]
-    runs += [(entry, configurations) for entry in experiment.entries[1:]]
+    runs += [(entry, configurations[start:start + chunk]) for entry in experiment.entries[1:]
+             for start in range(0, len(configurations), chunk)]
+    fitted = dict(experiment.fitted or {})
+
+    def fitted_model(entry):
+        if entry.label not in fitted:
+            model = entry.build()
+            fitted[entry.label] = (model, fit(model, experiment.train))
+        return fitted[entry.label]
+
+    outcomes = []
+    bar = progress(runs, desc="repeat the route", enabled=experiment.show_progress)
+    for entry, chosen in bar:
+        bar.set_postfix_str(entry.label)
+        model, state = fitted_model(entry)
+        outcomes.append(replay(model, state, chosen, visits, key=key)[1])
     rows, results = [], []
-    for entry, chosen in progress(runs, desc="repeat the route", enabled=experiment.show_progress):
-        model = entry.build()
-        outcome = replay(model, fit(model, experiment.train), chosen, visits, key=key)[1]
+    for (entry, chosen), outcome in zip(runs, outcomes):
         for index, strategy in enumerate(chosen):
             metrics = type(outcome.metrics)(*(array[index] for array in outcome.metrics))
             result = evaluation.navigation.summary(metrics)
