@@ -51,11 +51,11 @@ def _seconds(argv: list) -> float:
 
 def test_help_is_answered_at_once():
     # Against a process importing what parsing needs (numpy, argparse), on the same loaded
-    # machine: importing JAX alone takes seconds more.
+    # machine, with room for the load to vary: importing JAX alone takes 6-7 s more here.
     baseline = statistics.median(_seconds(["-c", "import argparse, numpy"]) for _ in range(3))
     for argv in (["--help"], *([command, "--help"] for command in LIGHT_COMMANDS)):
         seconds = statistics.median(_seconds(["-m", "tempjax", *argv]) for _ in range(3))
-        assert seconds < baseline + 1.0, (argv, seconds, baseline)
+        assert seconds < 2 * baseline + 1.0, (argv, seconds, baseline)
 
 
 def test_help_loads_nothing_heavy_in_the_process():

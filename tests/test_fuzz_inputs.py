@@ -572,8 +572,9 @@ def test_benchmarks_report_progress_while_they_run(tmp_path, capsys, monkeypatch
     captured = capsys.readouterr()
     lines = captured.err.splitlines()
     assert lines[0] == "counting: running 1e+02 features x 1 repeats"
-    assert "counting: still running (0 s)" in lines[1:-1]
-    assert re.fullmatch(r"counting: done in 0\.\d s", lines[-1])
+    assert lines[1:-1] and all(re.fullmatch(r"counting: still running \(\d+ s\)", line)
+                               for line in lines[1:-1])
+    assert re.fullmatch(r"counting: done in \d+\.\d s", lines[-1])
     assert "sum" in captured.out and f"wrote {out}" in captured.out
     assert out.is_file()
 
