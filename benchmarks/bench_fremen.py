@@ -13,10 +13,11 @@ instead (float64, both cores), a far stronger baseline than the vectorised formu
 feature, one cosf and one sinf per observation and period feeding four sums (CFrelement::add), the
 amplitudes, phases and sort of the components (CFrelement::update) and the estimate loop over the
 prediction times (CFrelement::estimate), on the same uint32 epoch times (prediction times
-truncated to whole seconds). `cc -O2` compiles it into a temporary folder at benchmark time (the
-row is skipped, with the reason printed, without a compiler). Each repeat runs C once and then each
-tempjax call once, so both see the same background load: tempjax on one thread (a subprocess pinned
-to one core with `taskset -c 0`, XLA's thread pool off), and on every core in this process.
+truncated to whole seconds), timed on at most `C_FEATURES` features and scaled linearly like
+numpy. `cc -O2` compiles it into a temporary folder at benchmark time (the rows are skipped, with
+the reason printed, without a compiler). Each repeat runs C once and then each tempjax call once,
+so both see the same background load: tempjax on one thread (a subprocess pinned to one core
+with `taskset -c 0`, XLA's thread pool off), and on every core in this process.
 
 `memory_row(features)` runs, in a fresh process, a map-layout fit + predict of that many features
 by `tj.models.fremen_fit_predict` and by `tj.fit` + `model.predict`, and reports the peak resident
@@ -47,6 +48,7 @@ QUERIES = 100
 ORDER = 2
 NUMPY_FEATURES = 10_000
 NUMPY_BLOCK = 64
+C_FEATURES = 10_000
 
 
 def make_history(features: int, layout: str, seed: int = 0) -> tj.History:
@@ -301,19 +303,20 @@ def c_rows(features: int, repeats: int) -> list[Row]:
             print(f"fremen: C rows skipped: `cc -O2` failed: {built.stderr.strip()}",
                   file=sys.stderr)
             return []
-        _write_c_inputs(data, features)
-        command = [binary, str(features), str(STEPS), str(len(_periods())), str(QUERIES),
+        c_features = min(features, C_FEATURES)
+        _write_c_inputs(data, features, c_features)
+        command = [binary, str(c_features), str(STEPS), str(len(_periods())), str(QUERIES),
                    str(ORDER), data]
         pinned = shutil.which("taskset") is not None
         child = ([shutil.which("taskset"), "-c", "0"] if pinned else []) + [
             sys.executable, "-m", "benchmarks.bench_fremen", "one_thread", str(features),
-            str(repeats), *command]
+            str(repeats), str(features / c_features), *command]
         environment = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " "
                                                    + ONE_THREAD_FLAGS).strip()}
         output = subprocess.run(child, check=True, capture_output=True, text=True,
                                 env=environment)
         one_thread = json.loads(output.stdout.splitlines()[-1])
-        every_core = _against_c(command, features, repeats)
+        every_core = _against_c(command, features, repeats, features / c_features)
     rows = []
     for threads, result in (("1 thread", one_thread), ("every core", every_core)):
         for way in ("fit+predict", "fit_predict"):
@@ -321,6 +324,7 @@ def c_rows(features: int, repeats: int) -> list[Row]:
                      "order": ORDER, "baseline": "original FreMEn algorithm in C, cc -O2, one "
                      "thread (the numpy columns)", "tempjax_threads": threads,
                      "pinned_to_one_core": pinned and threads == "1 thread",
+                     "c_features": c_features,
                      "c_ns_per_observation_period": 1e9 * median(result["c"])
                      / (features * STEPS * len(_periods())),
                      "tempjax_ns_per_observation_period": 1e9 * median(result[way])
@@ -339,20 +343,22 @@ def _queries(history: tj.History) -> np.ndarray:
     return history.times[history.mask].max() + np.linspace(0, 7 * 86400, QUERIES)
 
 
-def _write_c_inputs(path: str, features: int) -> None:
-    """The event history of `run` as the C program reads it: uint32 times [F, T], float32 states
-    [F, T] (1 for +1, else 0), float32 periods [K], uint32 prediction times [Q]."""
+def _write_c_inputs(path: str, features: int, first: int) -> None:
+    """The `first` features of the event history of `run` (`features` features) as the C program
+    reads them: uint32 times [F, T], float32 states [F, T] (1 for +1, else 0), float32 periods [K],
+    uint32 prediction times [Q]."""
     history = make_history(features, "events")
     with open(path, "wb") as file:
-        history.times.astype(np.uint32).tofile(file)
-        (history.observations().states == 1).astype(np.float32).tofile(file)
+        history.times[:first].astype(np.uint32).tofile(file)
+        (history.observations().states[:first] == 1).astype(np.float32).tofile(file)
         _periods().astype(np.float32).tofile(file)
         _queries(history).astype(np.uint32).tofile(file)
 
 
-def _against_c(command, features: int, repeats: int) -> dict:
-    """Seconds of the C program and of both tempjax fit + predict calls, one run of each per
-    repeat (C's own timing, without its start and its reading of the inputs)."""
+def _against_c(command, features: int, repeats: int, scale: float) -> dict:
+    """Seconds of the C program (its own timing, without its start and its reading of the
+    inputs, times `scale`: the features of the history over those C was given) and of both
+    tempjax fit + predict calls, one run of each per repeat."""
     history = make_history(features, "events")
     queries = _queries(history)
     model = tj.models.fremen(order=ORDER)
@@ -365,7 +371,7 @@ def _against_c(command, features: int, repeats: int) -> dict:
         result[f"{way}_compile"], result[way] = time.perf_counter() - start, []
     for _ in range(repeats):
         output = subprocess.run(command, check=True, capture_output=True, text=True)
-        result["c"].append(float(output.stdout.split()[0]))
+        result["c"].append(float(output.stdout.split()[0]) * scale)
         for way, call in calls.items():
             start = time.perf_counter()
             jax.block_until_ready(call())
@@ -436,7 +442,8 @@ def _measure(way: str, features: int) -> dict:
     return result
 
 if __name__ == "__main__":
-    if sys.argv[1] == "one_thread":  # features repeats C-command...
-        print(json.dumps(_against_c(sys.argv[4:], int(sys.argv[2]), int(sys.argv[3]))))
+    if sys.argv[1] == "one_thread":  # features repeats scale C-command...
+        print(json.dumps(_against_c(sys.argv[5:], int(sys.argv[2]), int(sys.argv[3]),
+                                    float(sys.argv[4]))))
     else:
         print(json.dumps(_measure(sys.argv[1], int(float(sys.argv[2])))))

@@ -60,11 +60,13 @@ _TIME_BLOCK = 256
 _BATCH_ROWS = 1024
 _MAX_TILE_FEATURES = 256
 _FEATURE_BLOCK = 2048
-# Event layout: features per block and observations per step of its loop. A block's sums
-# (2 or 4 x [K, 256] float32) stay in the L2 cache; each step's fusions evaluate 8 observations'
-# phasors in registers.
+# Event layout: features per block, and observations per step of its loop with one weight and
+# with several (_event_sums). A block's sums (2 or 4 x [K, 256] float32) stay in the L2 cache;
+# each step's fusions evaluate its observations' phasors in registers (measured on the CPU: the
+# reduction of several weights is slower over 8 observations, and three times slower over 16).
 _EVENT_FEATURES = 256
 _EVENT_STEPS = 8
+_EVENT_SHARED_STEPS = 4
 # The largest order and number of candidate periods for which _strongest streams over the periods
 # instead of calling lax.top_k: the loop is unrolled, and its size adds to the compile time
 # (about a second for order 2 of 84 periods).
@@ -691,13 +693,18 @@ def _event_sums(times, weights, steps, table: PeriodTable):
     """sum_t weights[r, t, b] (cos, sin)(w_k times[t, b]) -> [R, 2, K, B] over the first `steps`
     (traced) of the T observations of B features (times [T, B]; weights 0 where not valid).
 
-    One loop step adds _EVENT_STEPS observations to 2R sums [K, B]. Each sum is its own loop
-    carry, so that each of its fusions evaluates one polynomial (cos or sin) per observation and
-    period (XLA evaluates every output of a fusion on its own). The next step's observations are
-    sliced into the carry ahead of it: a slice fused into the phasor fusions keeps LLVM from
-    vectorising them.
+    One loop step adds a few observations to the 2R sums [K, B], every observation and period
+    costing one cos and one sin. With one weight (R = 1), each sum is its own loop carry, whose
+    fusion evaluates the one polynomial it needs. With more, a fusion per sum would evaluate the
+    phasor R times (XLA's CPU fusions have one output and share no work), so one variadic
+    reduction over the step's observations gives every sum: its operands share the phasor at
+    each index.
+    The next step's observations are sliced into the carry ahead of it: a slice fused into the
+    phasor fusions keeps LLVM from vectorising them.
     """
-    per_step = _EVENT_STEPS
+    rows = weights.shape[0]
+    sums = 2 * rows
+    per_step = _EVENT_STEPS if rows == 1 else _EVENT_SHARED_STEPS
     padding = -times.shape[0] % per_step
     if padding:
         times = jnp.pad(times, ((0, padding), (0, 0)))
@@ -708,18 +715,26 @@ def _event_sums(times, weights, steps, table: PeriodTable):
         return (lax.dynamic_slice_in_dim(times, i * per_step, per_step, 0),
                 lax.dynamic_slice_in_dim(weights, i * per_step, per_step, 1))
 
+    def add(a, b):
+        return tuple(x + y for x, y in zip(a, b))
+
     def step(i, carry):
-        sums, (t, w) = carry
-        angles = [reduced_angle(t[j], column) for j in range(per_step)]    # [K, B] each
-        sums = tuple(total + sum(w[r // 2, j] * (cosine if r % 2 == 0 else sine)(angle)
-                                 for j, angle in enumerate(angles))
-                     for r, total in enumerate(sums))
-        return sums, observations(i + 1)
+        totals, (t, w) = carry
+        if rows == 1:
+            angles = [reduced_angle(t[j], column) for j in range(per_step)]    # [K, B] each
+            parts = tuple(sum(w[0, j] * wave(angle) for j, angle in enumerate(angles))
+                          for wave in (cosine, sine))
+        else:
+            angle = reduced_angle(t[:, None, :], column)                       # [S, K, B]
+            waves = (cosine(angle), sine(angle))
+            terms = tuple(w[r // 2, :, None, :] * waves[r % 2] for r in range(sums))
+            parts = lax.reduce(terms, (np.float32(0),) * sums, add, (0,))
+        return add(totals, parts), observations(i + 1)
 
     zero = jnp.zeros((len(table.whole), times.shape[1]), jnp.float32)
-    sums, _ = lax.fori_loop(0, -(-steps // per_step), step,
-                            ((zero,) * (2 * weights.shape[0]), observations(0)))
-    return jnp.stack(sums).reshape((weights.shape[0], 2) + zero.shape)
+    totals, _ = lax.fori_loop(0, -(-steps // per_step), step,
+                              ((zero,) * sums, observations(0)))
+    return jnp.stack(totals).reshape((rows, 2) + zero.shape)
 
 
 # -- host-side checks ----------------------------------------------------------------------------
