@@ -4,8 +4,10 @@ Matches: B maps x K = 1000 match slots (a size is B x K, so 1e7 is 1e4 maps), 70
 are matches; per map 40% of the matches agree on a shift (+- 3 px), the rest are spread over the
 image. Per size:
 
-- `vote [B, K]`: `tj.heading.histogram_vote(dx, mask)` as a user calls it (host checks, padding,
-  transfer included); `vote kernel [B, K]`: `tj.heading.vote` inside `jax.jit` on device arrays.
+- `vote [B, K]`: `tj.heading.histogram_vote(dx, mask)` on numpy arrays as a user calls it (host
+  checks included; on a CPU the C++ kernel votes on the arrays as they are, elsewhere they are
+  padded and transferred); `vote kernel [B, K]`: `tj.heading.vote` inside `jax.jit` on device
+  arrays.
 - `vote kernel, groups`: the same matches as one [B K] row with the map of every match
   (`groups`), the layout of a route's features (what the repeat step runs).
 - numpy: the same rule vectorised: bins `clip(floor((dx + 10) / 20) + 20, 0, 40)`, one

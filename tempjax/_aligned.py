@@ -29,6 +29,10 @@ def padded_on_device(array: np.ndarray, shape: tuple) -> jax.Array:
     has that shape already."""
     if tuple(array.shape) == tuple(shape):
         return jax.device_put(array)
-    buffer = aligned_zeros(shape, array.dtype)
+    buffer = aligned_empty(shape, array.dtype)
     buffer[tuple(slice(0, n) for n in array.shape)] = array
+    # Only the padding is zeroed (zeroing all first would write the buffer twice): along each
+    # axis, what lies beyond `array` within the extent of `array` on the axes before.
+    for axis, size in enumerate(array.shape):
+        buffer[tuple(slice(0, n) for n in array.shape[:axis]) + (slice(size, None),)] = 0
     return jax.device_put(buffer)

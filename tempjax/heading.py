@@ -65,11 +65,16 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
     shift 0 and winner 0.
     """
     settings = VoteSettings(bins, bin_width, tolerance, min_inliers).checked()
-    dx, mask = checked_matches(dx, mask)
-    if not _checks.is_concrete(dx, mask, groups):
+    concrete = _checks.is_concrete(dx, mask, groups)
+    # On the host the kernel checks the matches' dx itself, in the pass that votes.
+    on_host = concrete and _native.on_host() and np.size(dx) > 0
+    dx, mask = checked_matches(dx, mask, finite=not on_host)
+    if not concrete:
         return _vote_compiled(dx, mask, map_rows(dx.shape, groups, num_groups), settings)
     group_array, maps = _checks.group_ids(groups, dx.shape, num_groups, batched=False,
                                           of="matches")
+    if on_host:
+        return _vote_on_host(dx, mask, group_array, maps, settings)
     # Padded to shape buckets with masked-out matches (which change nothing) so that calls of
     # similar size share one compilation: one host copy, which a CPU device adopts.
     shape = dx.shape
@@ -83,6 +88,25 @@ def histogram_vote(dx, mask=None, bins: int = 41, bin_width: float = 20.0,
     if padded_shape == shape:
         return result
     return _unpadded(result, shape, rows.maps_shape(shape))
+
+
+def _vote_on_host(dx: np.ndarray, mask: np.ndarray, group_array, maps: int,
+                  settings: VoteSettings) -> Vote:
+    """The vote of checked host matches by the C++ kernel on the arrays as they are (no padding,
+    no compilation), its results adopted by the CPU device."""
+    shape = dx.shape
+    rows_shape = (int(np.prod(shape[:-1], dtype=np.int64)), shape[-1])
+    group = np.zeros(shape[-1], np.int32) if group_array is None else group_array
+    result = _native.vote_on_host(dx.reshape(rows_shape), mask.reshape(rows_shape), group, maps,
+                                  *settings)
+    if isinstance(result, int):  # the flat index of the first match whose dx is not finite
+        raise ValueError(f"dx{_checks._index(result, shape)} = {dx.flat[result].item()!r} is not "
+                         "finite")
+    maps_shape = shape[:-1] if group_array is None else shape[:-1] + (maps,)
+    shift, winner, histogram, inliers = result
+    return Vote(*jax.device_put((shift.reshape(maps_shape), winner.reshape(maps_shape),
+                                 histogram.reshape(maps_shape + (settings.bins,)),
+                                 inliers.reshape(shape))))
 
 
 @partial(jax.jit, static_argnums=(1, 2))
@@ -226,9 +250,10 @@ def match_states(mask, correct) -> jax.Array:
 
 # -- validation ---------------------------------------------------------------------------------
 
-def checked_matches(dx, mask):
+def checked_matches(dx, mask, finite: bool = True):
     """(dx float32, mask bool) checked on the host where concrete (then numpy arrays), for their
-    shapes where traced. Only the matches (mask) of dx must be finite numbers float32 holds."""
+    shapes where traced. Only the matches (mask) of dx must be finite numbers float32 holds
+    (`finite`: checked here; else the caller checks that they are finite)."""
     concrete = _checks.is_concrete(dx)
     if concrete:
         dx = _checks.as_numeric("dx", dx)
@@ -245,7 +270,8 @@ def checked_matches(dx, mask):
         matches = mask if _checks.is_concrete(mask) else None
         dx = _checks.as_float32_values("dx", dx, where=matches)
         if matches is not None:
-            _checks.check_finite("dx", dx, where=matches)
+            if finite:
+                _checks.check_finite("dx", dx, where=matches)
             with np.errstate(over="ignore"):  # only entries that are not matches can overflow
                 return np.asarray(dx, np.float32), mask
     return jnp.asarray(dx, jnp.float32), jnp.asarray(mask).astype(bool)

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tempjax as tj
+from tempjax._aligned import padded_on_device
 
 H = tj.heading
 
@@ -214,10 +215,31 @@ def test_padding_is_invisible_to_the_vote():
         for rows, extra in ((H.Rows(), {}), (H.Rows(jnp.asarray(groups), 4),
                                               dict(groups=groups, num_groups=4))):
             called, direct = H.histogram_vote(dx, mask, **extra), compiled(dx, mask, rows)
-            for name in H.Vote._fields:
+            for name in ("winner", "histogram", "inliers"):
                 np.testing.assert_array_equal(np.asarray(getattr(called, name)),
                                               np.asarray(getattr(direct, name)),
                                               err_msg=f"{name} of {shape}")
+            # The same inliers; their mean may differ by float32 rounding, as XLA orders a sum
+            # over a padded row differently (the pure-JAX kernel).
+            np.testing.assert_allclose(np.asarray(called.shift), np.asarray(direct.shift),
+                                       rtol=1e-6, err_msg=f"shift of {shape}")
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.bool_, np.int32])
+def test_padded_on_device_zeroes_exactly_the_padding(dtype):
+    """The host copy behind the padded calls: `array` in the corner, zeros everywhere else."""
+    rng = np.random.default_rng(5)
+    for shape, padded in [((3, 5), (4, 8)), ((3, 5), (3, 8)), ((3, 5), (4, 5)),
+                          ((2, 3, 4), (4, 4, 8)), ((7,), (16,)), ((2, 2), (2, 2))]:
+        array = (rng.integers(1, 100, shape)).astype(dtype)
+        expected = np.zeros(padded, dtype)
+        expected[tuple(slice(0, n) for n in shape)] = array
+        # Memory just freed full of ones, which the buffer is likely to reuse.
+        stale = np.full(int(np.prod(padded)) * array.itemsize + 64, 0xFF, np.uint8)
+        del stale
+        device = padded_on_device(array, padded)
+        assert isinstance(device, jax.Array) and device.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(device), expected, err_msg=f"{shape} {padded}")
 
 
 def test_traced_input_is_checked_for_its_shapes():

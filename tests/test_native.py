@@ -229,6 +229,36 @@ def test_vote_equals_the_xla_vote(case):
 
 
 @needs_kernels
+@pytest.mark.parametrize("case", ["rows", "batched rows", "groups", "batched groups"])
+def test_the_vote_on_host_arrays_equals_the_compiled_vote(case):
+    """histogram_vote on numpy input runs the kernel on the arrays as they are (no padding, no
+    XLA); its results equal the compiled kernel's, on the device, of the shapes of the API."""
+    assert _native.on_host()
+    rng = np.random.default_rng(len(case) + 10)
+    shape = {"rows": (37, 101), "batched rows": (3, 5, 999), "groups": (20001,),
+             "batched groups": (4, 3001)}[case]
+    dx, mask = _matches(rng, shape)
+    dx[~mask & ~np.isfinite(dx)] = np.nan
+    dx[mask & ~np.isfinite(dx)] = 1.0  # a match's dx must be finite
+    groups = None if "rows" in case else rng.integers(0, 50, shape[-1]).astype(np.int32)
+    rows = heading.Rows() if groups is None else heading.Rows(jnp.asarray(groups), 50)
+    settings = heading.VoteSettings(bins=41, bin_width=20.0, tolerance=30.0, min_inliers=3)
+    vote = heading.histogram_vote(dx, mask, *settings, groups=groups)
+    compiled = jax.jit(heading._vote_native, static_argnums=3)(jnp.asarray(dx), jnp.asarray(mask),
+                                                               rows, settings)
+    for name in ("shift", "winner", "histogram", "inliers"):
+        ours = getattr(vote, name)
+        assert isinstance(ours, jax.Array), name
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(getattr(compiled, name)),
+                                      err_msg=name)
+    mask.reshape(-1)[-1] = True
+    dx.reshape(-1)[-1] = np.inf
+    where = ", ".join(str(n - 1) for n in shape)
+    with pytest.raises(ValueError, match=rf"dx\[{where}\] = inf is not finite"):
+        heading.histogram_vote(dx, mask, groups=groups)
+
+
+@needs_kernels
 def test_vote_with_a_map_outside_the_maps_is_an_error_not_a_stray_write():
     dx = jnp.zeros((1, 6), jnp.float32)
     groups = jnp.array([0, 0, 1, 1, 2, 7], jnp.int32)  # 7: not one of the 3 maps

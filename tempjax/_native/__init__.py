@@ -15,6 +15,10 @@ without them (no C++ compiler at install time: one RuntimeWarning says so); the 
 their pure-JAX kernels, which compute the same results up to float32 rounding, slower on a CPU
 (the Monte-Carlo keys: the same distribution, from other random numbers). Other platforms (GPUs)
 always run the pure-JAX kernels.
+
+Where the default device is the CPU, concrete (numpy) inputs need no XLA around a kernel: `vote_on_host`
+runs the vote on the host arrays as they are, into arrays the device adopts (no padding to a shape
+bucket, no copies, nothing compiled).
 """
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ import numpy as np
 
 from jax import ffi as _ffi
 
+from .._aligned import aligned_empty
+
 # The extension modules, best instruction set first, by the variant names the baseline reports.
 _BASELINE = "_kernels"
 _VARIANTS = {"x86-64-v4": "_kernels_v4", "x86-64-v3": "_kernels_v3"}
@@ -39,6 +45,7 @@ _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempja
 _lock = threading.Lock()
 _loaded: bool | None = None
 _variant: str | None = None
+_module = None  # the loaded extension module
 
 
 def available() -> bool:
@@ -54,6 +61,43 @@ def variant() -> str | None:
     """The instruction set of the loaded kernels ('x86-64-v4', 'x86-64-v3', 'x86-64', or
     'plain' off x86-64), None where they are not loaded."""
     return _variant if available() else None
+
+
+def on_host() -> bool:
+    """Whether the kernels run on host arrays here: they are loaded and JAX's default device is a
+    CPU (its arrays are host memory)."""
+    if not available():
+        return False
+    default = jax.config.jax_default_device
+    if default is None:
+        return jax.default_backend() == "cpu"
+    return (default if isinstance(default, str) else default.platform) == "cpu"
+
+
+def vote_on_host(dx: np.ndarray, mask: np.ndarray, group: np.ndarray, maps: int, bins: int,
+                 bin_width: float, tolerance: float, min_inliers: int):
+    """`vote` on host arrays, without XLA: dx float32 and mask bool [R, K], group int32 [K]
+    (column k of row r belongs to map r * maps + group[k], groups in [0, maps)). Returns
+    (shift [R * maps] float32, winner [R * maps] int32, histogram [R * maps, bins] int32,
+    inliers [R, K] bool) as numpy arrays a CPU device adopts without a copy, or, where a
+    match's dx is not finite, the flat index of the first such match (nothing voted)."""
+    _require()
+    rows, width = dx.shape
+    results = (aligned_empty((rows * maps,), np.float32), aligned_empty((rows * maps,), np.int32),
+               aligned_empty((rows * maps, bins), np.int32), aligned_empty((rows, width), np.bool_))
+    first_bad = _module.vote(
+        np.ascontiguousarray(dx, np.float32), np.ascontiguousarray(mask, np.bool_),
+        np.ascontiguousarray(group, np.int32), rows, width, maps, bins, float(bin_width),
+        float(tolerance), min_inliers, _host_threads(), *results)
+    return results if first_bad < 0 else first_bad
+
+
+def _host_threads() -> int:
+    """The CPUs this process may run on (as XLA sizes its pool)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # no affinity outside Linux
+        return os.cpu_count() or 1
 
 
 def weighted_by_group(weights: jax.Array, group: jax.Array, states: jax.Array) -> jax.Array:
@@ -138,7 +182,7 @@ def switched_off() -> bool:
 
 
 def _load() -> bool:
-    global _variant
+    global _variant, _module
     if switched_off():
         return False
     try:
@@ -167,6 +211,7 @@ def _load() -> bool:
     for target in _TARGETS:
         _ffi.register_ffi_target(target, module.targets[target], platform="cpu")
     _variant = module.variant
+    _module = module
     return True
 
 

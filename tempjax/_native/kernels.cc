@@ -22,6 +22,8 @@
 #include <limits>
 #include <memory>
 #include <mutex>
+#include <system_error>
+#include <thread>
 #include <utility>
 #include <vector>
 
@@ -52,10 +54,10 @@ inline std::pair<int64_t, int64_t> Range(int64_t count, int64_t chunks, int64_t 
   return {std::min(count, chunk * step), std::min(count, (chunk + 1) * step)};
 }
 
-// Runs body(begin, end) over [0, count) split into one chunk per thread of XLA's intra-op pool
-// (the caller's thread takes the last), and returns when all chunks are done.
-template <typename Body>
-void ParallelFor(ffi::ThreadPool& pool, int64_t count, int64_t min_chunk, const Body& body) {
+// Runs body(begin, end) over [0, count) split into one chunk per thread of `pool` (XLA's intra-op
+// pool, or HostThreads; the caller's thread takes the last), and returns when all chunks are done.
+template <typename Pool, typename Body>
+void ParallelFor(Pool& pool, int64_t count, int64_t min_chunk, const Body& body) {
   const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
   const int64_t chunks =
       std::max<int64_t>(std::min(threads, count / std::max<int64_t>(min_chunk, 1)), 1);
@@ -156,13 +158,37 @@ ffi::Error WeightedByGroup(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> weights,
   return ffi::Error::Success();
 }
 
-// body(chunk) for chunk in [0, chunks), spread over XLA's intra-op pool.
-template <typename Body>
-void ForEachChunk(ffi::ThreadPool& pool, int64_t chunks, const Body& body) {
+// body(chunk) for chunk in [0, chunks), spread over the threads of `pool`.
+template <typename Pool, typename Body>
+void ForEachChunk(Pool& pool, int64_t chunks, const Body& body) {
   ParallelFor(pool, chunks, 1, [&](int64_t begin, int64_t end) {
     for (int64_t chunk = begin; chunk < end; ++chunk) body(chunk);
   });
 }
+
+// The pool of a call from Python (no XLA around it): each task on a thread of its own, joined
+// when the pool goes; a task whose thread cannot be started runs in the caller's thread, as
+// XLA's pool does.
+class HostThreads {
+ public:
+  explicit HostThreads(int64_t threads) : threads_(std::max<int64_t>(threads, 1)) {}
+  ~HostThreads() {
+    for (std::thread& thread : running_) thread.join();
+  }
+  int64_t num_threads() const { return threads_; }
+  template <typename F>
+  void Schedule(F&& task) {
+    try {
+      running_.emplace_back(task);
+    } catch (const std::system_error&) {
+      task();
+    }
+  }
+
+ private:
+  int64_t threads_;
+  std::vector<std::thread> running_;
+};
 
 struct VoteRule {
   int32_t bins, centre_bin;
@@ -220,8 +246,12 @@ bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
     for (int64_t start = run; start < stop; start += kBlock) {
       const int64_t size = std::min(kBlock, stop - start);
       // The bins first, in a loop the compiler vectorises; then the increments.
-      for (int64_t j = 0; j < size; ++j)
-        block_bins[j] = matched[start + j] ? local.Bin(dx[start + j]) : local.bins;
+      // Every bin computed, then selected: a load only where matched is a masked load, which
+      // some CPUs (AMD Zen 1) run at a fraction of the speed of a plain one.
+      for (int64_t j = 0; j < size; ++j) {
+        const int32_t bin = local.Bin(dx[start + j]);
+        block_bins[j] = matched[start + j] ? bin : local.bins;
+      }
       int64_t j = 0;
       for (; j + kCopies <= size; j += kCopies)
         for (int copy = 0; copy < kCopies; ++copy) ++copies[copy * width + block_bins[j + copy]];
@@ -294,29 +324,21 @@ void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int3
   }
 }
 
-// The histogram vote of tempjax.heading.vote: dx and mask [R, K]; map of column k in row r:
-// r * maps + group[k]. Outputs shift and winner [R * maps], histogram [R * maps, bins],
-// inliers [R, K]. Rows are split over the threads; a row, when there are fewer rows than
-// threads (the map layout: one row of every map's matches), is split by columns.
-ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi::PRED> mask,
-                ffi::Buffer<ffi::S32> group, int64_t maps, int64_t bins, float bin_width,
-                float tolerance, int64_t min_inliers, ffi::ResultBuffer<ffi::F32> shift,
-                ffi::ResultBuffer<ffi::S32> winner, ffi::ResultBuffer<ffi::S32> histogram,
-                ffi::ResultBuffer<ffi::PRED> inliers) {
-  const auto shape = dx.dimensions();
-  if (shape.size() != 2 || mask.dimensions().size() != 2 || mask.dimensions()[0] != shape[0] ||
-      mask.dimensions()[1] != shape[1] || group.dimensions().size() != 1 ||
-      group.dimensions()[0] != shape[1] || maps < 1 || bins < 1)
-    return ffi::Error::InvalidArgument("vote: dx and mask [R, K], group [K], maps >= 1, bins >= 1");
-  const int64_t rows = shape[0], width = shape[1];
-  const int32_t* column_map = group.typed_data();
+// The histogram vote of tempjax.heading.vote: dx and mask [R, K] (rows x width); map of column
+// k in row r: r * maps + group[k] (column_map). Writes shift and winner [R * maps], histogram
+// [R * maps, bins], inliers [R, K]; returns false where a map is outside [0, maps) (maps >= 1,
+// bins >= 1). Rows are split over the threads; a row, when there are fewer rows than threads
+// (the map layout: one row of every map's matches), is split by columns.
+template <typename Pool>
+bool VoteRows(Pool& pool, const float* all_dx, const bool* all_mask, int64_t rows, int64_t width,
+              const int32_t* column_map, int64_t maps, int64_t bins, float bin_width,
+              float tolerance, int64_t min_inliers, float* shift_out, int32_t* winner_out,
+              int32_t* histogram_out, bool* inliers_out) {
   const int32_t centre_bin = static_cast<int32_t>(bins / 2);
   const VoteRule rule{static_cast<int32_t>(bins), centre_bin, bin_width, bin_width / 2.0f,
                       static_cast<float>(centre_bin), static_cast<float>(bins - 1), tolerance};
   const int64_t needed = std::max<int64_t>(min_inliers, 1);
   const int64_t slots = maps * bins;
-  const float* all_dx = dx.typed_data();
-  const bool* all_mask = mask.typed_data();
   const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
   const int64_t column_chunks = rows >= threads ? 1 : std::min<int64_t>(threads, width / 4096 + 1);
 
@@ -328,7 +350,7 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
     const bool* row_mask = all_mask + row * width;
     const int64_t parts = split ? column_chunks : 1;
     // The first part counts into the output, the others into their own histograms, added after.
-    int32_t* row_counts = histogram->typed_data() + row * slots;
+    int32_t* row_counts = histogram_out + row * slots;
     std::fill(row_counts, row_counts + slots, 0);
     std::unique_ptr<int32_t[]> other_counts(new int32_t[(parts - 1) * slots]());
     std::unique_ptr<int32_t[]> copies(new int32_t[parts * kCopies * (bins + 1)]);
@@ -345,7 +367,7 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
       for (int64_t slot = 0; slot < slots; ++slot)
         row_counts[slot] += other_counts[(part - 1) * slots + slot];
     std::unique_ptr<float[]> centre(new float[maps]);
-    int32_t* row_winner = winner->typed_data() + row * maps;
+    int32_t* row_winner = winner_out + row * maps;
     for (int64_t map = 0; map < maps; ++map) {
       const int32_t* counts = row_counts + map * bins;
       const int64_t best = std::max_element(counts, counts + bins) - counts;  // the first maximum
@@ -354,14 +376,14 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
     }
     std::unique_ptr<float[]> sums(new float[parts * maps]());
     std::unique_ptr<int32_t[]> totals(new int32_t[parts * maps]());
-    bool* row_inliers = inliers->typed_data() + row * width;
+    bool* row_inliers = inliers_out + row * width;
     auto inlier_part = [&](int64_t part) {
       const auto [begin, end] = Range(width, parts, part);
       Inliers(rule, row_dx, row_mask, column_map, maps == 1, centre.get(), begin, end, row_inliers,
               sums.get() + part * maps, totals.get() + part * maps);
     };
     if (split) ForEachChunk(pool, parts, inlier_part); else inlier_part(0);
-    float* row_shift = shift->typed_data() + row * maps;
+    float* row_shift = shift_out + row * maps;
     for (int64_t map = 0; map < maps; ++map) {
       float sum = 0.0f;
       int64_t total = 0;
@@ -379,8 +401,53 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
       for (int64_t row = begin; row < end; ++row) vote_row(row, false);
     });
   }
-  if (out_of_range) return ffi::Error::InvalidArgument("vote: a match's map is outside [0, maps)");
+  return !out_of_range;
+}
+
+// VoteRows as the FFI handler of tempjax._native.vote.
+ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi::PRED> mask,
+                ffi::Buffer<ffi::S32> group, int64_t maps, int64_t bins, float bin_width,
+                float tolerance, int64_t min_inliers, ffi::ResultBuffer<ffi::F32> shift,
+                ffi::ResultBuffer<ffi::S32> winner, ffi::ResultBuffer<ffi::S32> histogram,
+                ffi::ResultBuffer<ffi::PRED> inliers) {
+  const auto shape = dx.dimensions();
+  if (shape.size() != 2 || mask.dimensions().size() != 2 || mask.dimensions()[0] != shape[0] ||
+      mask.dimensions()[1] != shape[1] || group.dimensions().size() != 1 ||
+      group.dimensions()[0] != shape[1] || maps < 1 || bins < 1)
+    return ffi::Error::InvalidArgument("vote: dx and mask [R, K], group [K], maps >= 1, bins >= 1");
+  if (!VoteRows(pool, dx.typed_data(), mask.typed_data(), shape[0], shape[1], group.typed_data(),
+                maps, bins, bin_width, tolerance, min_inliers, shift->typed_data(),
+                winner->typed_data(), histogram->typed_data(), inliers->typed_data()))
+    return ffi::Error::InvalidArgument("vote: a match's map is outside [0, maps)");
   return ffi::Error::Success();
+}
+
+// The first index of a match (mask) whose dx is not finite in [0, count), or -1, split over the
+// threads of `pool`.
+template <typename Pool>
+int64_t FirstNonFiniteMatch(Pool& pool, const float* dx, const bool* mask, int64_t count) {
+  const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
+  const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
+  std::vector<int64_t> first(threads, -1);
+  ForEachChunk(pool, threads, [&](int64_t part) {
+    const auto [begin, end] = Range(count, threads, part);
+    constexpr int64_t kBlock = 1024;
+    for (int64_t start = begin; start < end; start += kBlock) {
+      const int64_t stop = std::min(end, start + kBlock);
+      uint8_t bad = 0;  // a block at a time without a branch, then the entry where one is bad
+      for (int64_t i = start; i < stop; ++i)
+        bad |= matched[i] & !(std::fabs(dx[i]) <= std::numeric_limits<float>::max());
+      if (!bad) continue;
+      for (int64_t i = start; i < stop; ++i)
+        if (matched[i] && !(std::fabs(dx[i]) <= std::numeric_limits<float>::max())) {
+          first[part] = i;
+          return;
+        }
+    }
+  });
+  for (int64_t index : first)
+    if (index >= 0) return index;
+  return -1;
 }
 
 #ifdef TEMPJAX_AVX512
@@ -700,10 +767,10 @@ inline uint64_t KeySeed(const uint32_t* words, int64_t count) {
   return seed;
 }
 
-// The uniform of element `counter`: (2k + 1) / 2**24 for k the top 23 bits of its output, in
+// The uniform of an element of the noise from its generator output `bits` (that of element
+// `counter`: Mix64(seed + (counter + 1) x kGamma)): (2k + 1) / 2**24 for k the top 23 bits, in
 // [2**-24, 1 - 2**-24] (exact in float32; never 0 or 1).
-inline float Uniform(uint64_t seed, uint64_t counter) {
-  const uint64_t bits = Mix64(seed + (counter + 1) * kGamma);
+inline float UniformOf(uint64_t bits) {
   return static_cast<float>(static_cast<int32_t>(bits >> 40) | 1) * 0x1p-24f;
 }
 
@@ -750,10 +817,13 @@ inline float MonteCarloKey(float value, float lowest, float scale, float eps, fl
 template <typename Parameters>
 void MonteCarloRange(const float* __restrict values, int64_t size, float eps, uint64_t seed,
                      uint64_t counter, const Parameters& parameters, float* __restrict keys) {
+  // The uniform of element counter + i, the generator's input advanced by an addition per
+  // element (not a 64-bit product, which AVX2 has no instruction for).
+  uint64_t state = seed + (counter + 1) * kGamma;
   for (int64_t i = 0; i < size; ++i) {
     const auto [lowest, scale] = parameters(i);
-    keys[i] = MonteCarloKey(values[i], lowest, scale, eps,
-                            Uniform(seed, counter + static_cast<uint64_t>(i)));
+    keys[i] = MonteCarloKey(values[i], lowest, scale, eps, UniformOf(Mix64(state)));
+    state += kGamma;
   }
 }
 
@@ -922,6 +992,89 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_vote, Vote,
 
 namespace {
 
+// A C-contiguous buffer of a Python object (released when it goes), checked for its item size
+// and number of items.
+class HostBuffer {
+ public:
+  HostBuffer(PyObject* object, const char* name, Py_ssize_t itemsize, Py_ssize_t items,
+             bool writable) {
+    const int flags = PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(object, &view_, flags) < 0) return;
+    held_ = true;
+    if (view_.itemsize != itemsize || view_.len != itemsize * items) {
+      PyErr_Format(PyExc_ValueError, "vote: %s must hold %zd items of %zd bytes, got %zd bytes",
+                   name, items, itemsize, view_.len);
+      return;
+    }
+    ok_ = true;
+  }
+  ~HostBuffer() {
+    if (held_) PyBuffer_Release(&view_);
+  }
+  bool ok() const { return ok_; }
+  template <typename T>
+  T* data() const {
+    return static_cast<T*>(view_.buf);
+  }
+
+ private:
+  Py_buffer view_{};
+  bool held_ = false, ok_ = false;
+};
+
+// vote(dx, mask, group, rows, width, maps, bins, bin_width, tolerance, min_inliers, threads,
+// shift, winner, histogram, inliers): VoteRows on host buffers (dx float32 and mask bool
+// [rows * width], group int32 [width]; outputs shift float32 and winner int32 [rows * maps],
+// histogram int32 [rows * maps * bins], inliers bool [rows * width]) on `threads` threads, the
+// GIL released. First checks that every match's dx is finite: returns -1 once voted, else the
+// index of the first match whose dx is not (nothing voted).
+PyObject* HostVote(PyObject*, PyObject* args) {
+  PyObject *dx_object, *mask_object, *group_object, *shift_object, *winner_object,
+      *histogram_object, *inliers_object;
+  long long rows, width, maps, bins, min_inliers, threads;
+  float bin_width, tolerance;
+  if (!PyArg_ParseTuple(args, "OOOLLLLffLLOOOO", &dx_object, &mask_object, &group_object, &rows,
+                        &width, &maps, &bins, &bin_width, &tolerance, &min_inliers, &threads,
+                        &shift_object, &winner_object, &histogram_object, &inliers_object))
+    return nullptr;
+  if (rows < 0 || width < 0 || maps < 1 || bins < 1 || rows > (1LL << 40) / std::max(width, 1LL) ||
+      maps > (1LL << 40) / bins) {
+    PyErr_SetString(PyExc_ValueError, "vote: rows, width >= 0, maps, bins >= 1");
+    return nullptr;
+  }
+  const Py_ssize_t count = rows * width, per_map = rows * maps;
+  const HostBuffer dx(dx_object, "dx", 4, count, false);
+  if (!dx.ok()) return nullptr;
+  const HostBuffer mask(mask_object, "mask", 1, count, false);
+  if (!mask.ok()) return nullptr;
+  const HostBuffer group(group_object, "group", 4, width, false);
+  if (!group.ok()) return nullptr;
+  const HostBuffer shift(shift_object, "shift", 4, per_map, true);
+  if (!shift.ok()) return nullptr;
+  const HostBuffer winner(winner_object, "winner", 4, per_map, true);
+  if (!winner.ok()) return nullptr;
+  const HostBuffer histogram(histogram_object, "histogram", 4, per_map * bins, true);
+  if (!histogram.ok()) return nullptr;
+  const HostBuffer inliers(inliers_object, "inliers", 1, count, true);
+  if (!inliers.ok()) return nullptr;
+  int64_t non_finite = -1;
+  bool in_range = true;
+  Py_BEGIN_ALLOW_THREADS
+  HostThreads pool(threads);
+  non_finite = FirstNonFiniteMatch(pool, dx.data<float>(), mask.data<bool>(), count);
+  if (non_finite < 0)
+    in_range = VoteRows(pool, dx.data<float>(), mask.data<bool>(), rows, width,
+                        group.data<int32_t>(), maps, bins, bin_width, tolerance, min_inliers,
+                        shift.data<float>(), winner.data<int32_t>(), histogram.data<int32_t>(),
+                        inliers.data<bool>());
+  Py_END_ALLOW_THREADS
+  if (!in_range) {
+    PyErr_SetString(PyExc_ValueError, "vote: a match's map is outside [0, maps)");
+    return nullptr;
+  }
+  return PyLong_FromLongLong(non_finite);
+}
+
 PyObject* CpuVariants(PyObject*, PyObject*) {
   PyObject* variants = PyList_New(0);
   if (!variants) return nullptr;
@@ -949,6 +1102,8 @@ PyMethodDef kMethods[] = {
     {"cpu_variants", CpuVariants, METH_NOARGS,
      "The instruction-set variants of the kernels this CPU runs, best first (x86-64-v4, "
      "x86-64-v3); the baseline always runs."},
+    {"vote", HostVote, METH_VARARGS,
+     "The histogram vote on host buffers, without XLA (see HostVote in kernels.cc)."},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef kModule = {PyModuleDef_HEAD_INIT, TEMPJAX_STRING(TEMPJAX_MODULE),
