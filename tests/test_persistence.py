@@ -108,7 +108,7 @@ def test_dense_observations_keep_float32_accuracy():
 
 def _log_e1_float64(x):
     """log E1(x): scipy's E1 below 600 (where it is representable), else its asymptotic series."""
-    return np.log(special.exp1(x)) if x < 600 else -x - np.log(x) + np.log1p(-1 / x + 2 / x ** 2)
+    return np.log(special.exp1(x)) if x < 600 else -x - np.log(x) + np.log1p(-1 / x + 2 / x / x)
 
 
 def _log_posterior_float64(times, detected, lambda_l, lambda_u, p_m, p_f, query):
@@ -208,3 +208,50 @@ def test_bad_parameters_name_the_value(params, message):
     with pytest.raises(ValueError, match=message):
         tj.models.persistence(**{"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2, "P_F": 0.05,
                                  **params})
+
+
+def _posterior_and_float64(lambda_l, lambda_u, seed=1):
+    rng = np.random.default_rng(seed)
+    times = np.sort(rng.uniform(0, 1e6, 60))
+    times -= times[0]
+    detected = rng.random(60) > 0.3
+    model = tj.models.persistence(lambda_l, lambda_u, 0.1, 0.05)
+    history = tj.History.from_events(times[None], np.where(detected, 1, -1)[None])
+    query = times[-1] + np.array([0.0, 100.0, 1e4])
+    actual = np.asarray(model.predict(tj.fit(model, history), query))[0]
+    expected = [np.exp(_log_posterior_float64(times, detected, lambda_l, lambda_u, 0.1, 0.05, q))
+                for q in query]
+    return actual, np.array(expected)
+
+
+@pytest.mark.parametrize("lambda_l", [1e-30, 1e-40, 1e-50, 1e-300])
+def test_rates_below_float32_keep_their_logarithm(lambda_l):
+    """lambda_l = 1e-50 is 0 in float32; its logarithm, taken on the host, keeps the prior (the
+    posterior was constant, off by 1e-4, when the device took log(0))."""
+    actual, expected = _posterior_and_float64(lambda_l, 1e-3)
+    np.testing.assert_allclose(actual, expected, atol=1e-6)
+    assert actual[2] < actual[0]  # the prior still decays (it was constant)
+
+
+@pytest.mark.parametrize("lambda_u", [1e3, 1e30, 1e39, 1e300])
+def test_rates_beyond_float32_act_as_their_limit(lambda_u):
+    actual, expected = _posterior_and_float64(1e-7, lambda_u)
+    np.testing.assert_allclose(actual, expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"lambda_l": 1e-6, "lambda_u": 1.001e-6}, r"lambda_u = 1.001e-06 must be at least 1.01 x "
+                                                r"lambda_l = 1e-06"),
+    ({"lambda_l": [1e-7, 1e-6], "lambda_u": [1e-3, 1.005e-6]}, r"lambda_u\[1\] = 1.005e-06"),
+    ({"lambda_l": 1e-50, "lambda_u": 1e-31}, r"lambda_u = 1e-31 must be >= 1e-30"),
+    ({"lambda_l": 1e-50, "lambda_u": [1e-3, 1e-35]}, r"lambda_u\[1\] = 1e-35 must be >= 1e-30"),
+])
+def test_rates_float32_cannot_resolve_raise(params, message):
+    with pytest.raises(ValueError, match=message):
+        tj.models.persistence(**params, P_M=0.2, P_F=0.05)
+
+
+def test_supported_range_edges_match_float64():
+    for lambda_l, lambda_u in [(1e-6, 1.01e-6), (1e-50, 1e-30)]:
+        actual, expected = _posterior_and_float64(lambda_l, lambda_u)
+        np.testing.assert_allclose(actual, expected, atol=5e-5)

@@ -45,6 +45,10 @@ __all__ = ["persistence"]
 
 
 _SHORT = 0.2  # intervals below this fraction of the elapsed time (and of 1 / lambda_l) are short
+# The supported rates: lambda_u >= MIN_LAMBDA_U and lambda_u >= MIN_RATE_RATIO * lambda_l; any
+# positive lambda_l below (its logarithm is taken on the host) and any finite lambda_u above.
+MIN_LAMBDA_U = 1e-30
+MIN_RATE_RATIO = 1.01
 
 
 class PersistenceStats(NamedTuple):
@@ -54,7 +58,9 @@ class PersistenceStats(NamedTuple):
     latest: time of the latest observation (t0 before any).
     log_survival: log S(latest - t0). log_ratio: r_N = log(L_N / p(Y | T >= latest)), with L_N
     Rosen's lower partial sum (-inf before any observation).
-    lambda_l, lambda_u: rates (1/s) of the survival prior; log_norm = log ln(lambda_u / lambda_l).
+    lambda_l, lambda_u: rates (1/s) of the survival prior, and their logarithms log_lambda_l,
+    log_lambda_u (taken in float64 on the host: a rate below float32's range rounds to 0 on the
+    device, its logarithm does not); log_norm = log ln(lambda_u / lambda_l).
     log_hit_ratio, log_miss_ratio: log(P(y | gone) / P(y | exists)) of a detection, of a miss.
     """
 
@@ -64,6 +70,8 @@ class PersistenceStats(NamedTuple):
     log_ratio: jax.Array
     lambda_l: jax.Array
     lambda_u: jax.Array
+    log_lambda_l: jax.Array
+    log_lambda_u: jax.Array
     log_norm: jax.Array
     log_hit_ratio: jax.Array
     log_miss_ratio: jax.Array
@@ -79,9 +87,11 @@ class Prior(NamedTuple):
     log_norm: jax.Array
 
 
-def prior(lambda_l, lambda_u, log_norm) -> Prior:
-    """The constants of rates lambda_l < lambda_u (1/s); log_norm = log ln(lambda_u / lambda_l)."""
-    return Prior(lambda_l, lambda_u, jnp.log(lambda_l), jnp.log(lambda_u), log_norm)
+def prior(stats: PersistenceStats, index=...) -> Prior:
+    """The prior's constants of `stats` (each indexed by `index`, e.g. [:, None] to broadcast
+    against [F, Q] times)."""
+    return Prior(stats.lambda_l[index], stats.lambda_u[index], stats.log_lambda_l[index],
+                 stats.log_lambda_u[index], stats.log_norm[index])
 
 
 def log_survival(elapsed, constants: Prior, log_elapsed=None):
@@ -132,8 +142,9 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
     """Rosen et al.'s persistence filter; predict gives P(the feature still exists at t) [F].
 
     lambda_l < lambda_u: rates (1/s) bounding the survival prior (features live between ~1/lambda_u
-    and ~1/lambda_l seconds). P_M: probability of missing an existing feature; P_F: probability of a
-    false detection of a gone one. Each is a scalar or one value per feature ([F]).
+    and ~1/lambda_l seconds); supported: lambda_u >= 1e-30 and lambda_u >= 1.01 lambda_l (else a
+    ValueError), any positive lambda_l and finite lambda_u otherwise. P_M: probability of missing
+    an existing feature; P_F: probability of a false detection of a gone one. Each is a scalar or one value per feature ([F]).
     `init(F, initialization_time=None)`: t0 per feature ([F] or a scalar, absolute seconds); None
     starts every feature at its first observation. A feature with neither predicts 1. Times before
     a feature's latest observation are predicted as at that observation (the filter's belief is
@@ -152,11 +163,28 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
         index = "" if low.ndim == 0 else f"[{bad[0]}]"
         raise ValueError(f"lambda_l{index} = {float(low.flat[bad[0]])!r} must be < "
                          f"lambda_u{index} = {float(high.flat[bad[0]])!r}")
+    # S(t) is a difference of two E1 values divided by ln(lambda_u / lambda_l): for closer rates
+    # float32 keeps too few of its digits (posterior errors of 2e-4 at a ratio of 1.001).
+    bad = np.flatnonzero(high < MIN_RATE_RATIO * low)
+    if bad.size:
+        index = "" if low.ndim == 0 else f"[{bad[0]}]"
+        raise ValueError(f"lambda_u{index} = {float(high.flat[bad[0]])!r} must be at least "
+                         f"{MIN_RATE_RATIO} x lambda_l{index} = {float(low.flat[bad[0]])!r}: float32 "
+                         "cannot resolve the survival prior of closer rates")
+    # The prior's density needs lambda_u - lambda_l as a normal float32.
+    bad = np.flatnonzero(np.atleast_1d(params["lambda_u"]) < MIN_LAMBDA_U)
+    if bad.size:
+        index = "" if params["lambda_u"].ndim == 0 else f"[{bad[0]}]"
+        raise ValueError(f"lambda_u{index} = {float(params['lambda_u'].flat[bad[0]])!r} must be "
+                         f">= {MIN_LAMBDA_U!r} (1/s): float32 cannot hold the prior's density "
+                         "below")
     num_parameters = next(iter(lengths.values()), None)
     with np.errstate(divide="ignore", invalid="ignore"):
         per_feature = {
             "lambda_l": params["lambda_l"], "lambda_u": params["lambda_u"],
-            "log_norm": np.log(np.log(params["lambda_u"] / params["lambda_l"])),
+            "log_lambda_l": np.log(params["lambda_l"]), "log_lambda_u": np.log(params["lambda_u"]),
+            # A difference of logarithms: lambda_u / lambda_l itself may overflow float64.
+            "log_norm": np.log(np.log(params["lambda_u"]) - np.log(params["lambda_l"])),
             "log_hit_ratio": np.log(params["P_F"]) - np.log1p(-params["P_M"]),
             "log_miss_ratio": np.log1p(-params["P_F"]) - np.log(params["P_M"])}
 
@@ -182,7 +210,7 @@ def _init(num_features: int, start, **parameters) -> PersistenceStats:
 
 
 def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
-    constants = prior(stats.lambda_l, stats.lambda_u, stats.log_norm)
+    constants = prior(stats)
 
     def at(elapsed):
         # (positive, elapsed (1 where not), its logarithm): shared by log S and log f.
@@ -219,8 +247,7 @@ def _predict(stats: PersistenceStats, offsets: jax.Array) -> jax.Array:
     started = ~jnp.isnan(stats.start)
     start = jnp.where(started, stats.start, 0.0)[:, None]
     times = jnp.maximum(offsets[None, :], stats.latest[:, None])
-    log_s = log_survival(times - start, prior(stats.lambda_l[:, None], stats.lambda_u[:, None],
-                                              stats.log_norm[:, None]))
+    log_s = log_survival(times - start, prior(stats, (slice(None), None)))
     # log(p(Y) / p(Y | T >= t_N)); NaN only for observations the parameters call impossible.
     log_relative_evidence = jnp.logaddexp(stats.log_ratio, stats.log_survival)[:, None]
     posterior = jnp.where(jnp.isnan(log_relative_evidence), 0.0,
@@ -292,8 +319,12 @@ def _parameter(name: str, value, valid) -> np.ndarray:
 
 
 def _pad(values: np.ndarray, size: int, fill) -> np.ndarray:
-    """float32 [size]; padded features get a valid parameter so that they stay finite."""
-    return np.concatenate([values, np.full(size - len(values), fill)]).astype(np.float32)
+    """float32 [size]; padded features get a valid parameter so that they stay finite.
+
+    A lambda_u beyond float32's range becomes +inf, which the prior handles as the limit it is:
+    E1(lambda_u t) is below float32's range already for any t > 1e-36 s."""
+    with np.errstate(over="ignore"):
+        return np.concatenate([values, np.full(size - len(values), fill)]).astype(np.float32)
 
 
 register(ModelSpec(
