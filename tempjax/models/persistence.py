@@ -144,7 +144,8 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
     lambda_l < lambda_u: rates (1/s) bounding the survival prior (features live between ~1/lambda_u
     and ~1/lambda_l seconds); supported: lambda_u >= 1e-30 and lambda_u >= 1.01 lambda_l (else a
     ValueError), any positive lambda_l and finite lambda_u otherwise. P_M: probability of missing
-    an existing feature; P_F: probability of a false detection of a gone one. Each is a scalar or one value per feature ([F]).
+    an existing feature; P_F: probability of a false detection of a gone one. Each is a scalar or
+    one value per feature ([F]).
     `init(F, initialization_time=None)`: t0 per feature ([F] or a scalar, absolute seconds); None
     starts every feature at its first observation. A feature with neither predicts 1. Times before
     a feature's latest observation are predicted as at that observation (the filter's belief is
@@ -169,8 +170,8 @@ def persistence(lambda_l: float = 1e-7, lambda_u: float = 1e-3, P_M: float = 0.1
     if bad.size:
         index = "" if low.ndim == 0 else f"[{bad[0]}]"
         raise ValueError(f"lambda_u{index} = {float(high.flat[bad[0]])!r} must be at least "
-                         f"{MIN_RATE_RATIO} x lambda_l{index} = {float(low.flat[bad[0]])!r}: float32 "
-                         "cannot resolve the survival prior of closer rates")
+                         f"{MIN_RATE_RATIO} x lambda_l{index} = {float(low.flat[bad[0]])!r}: "
+                         "float32 cannot resolve the survival prior of closer rates")
     # The prior's density needs lambda_u - lambda_l as a normal float32.
     bad = np.flatnonzero(np.atleast_1d(params["lambda_u"]) < MIN_LAMBDA_U)
     if bad.size:
