@@ -11,6 +11,10 @@ weeks, states -1/0/+1 at random (detected = +1), one parameter set for all featu
   steps, in float64, with the same log E1 (series for x <= 1, the Abramowitz-Stegun rational form
   above; float64 keeps enough digits in the difference of log S values that it needs no Simpson
   rule for short intervals); timed on at most `NUMPY_FEATURES` features and scaled linearly.
+  (It is the faster of the two float64 versions: scipy.special.exp1 takes twice its log E1.)
+- reference (not timed): the recursion in float64 with scipy.special.exp1, on at most
+  `REFERENCE_FEATURES` features; the largest absolute difference of the posteriors (fit+predict's,
+  float32) from it is printed on stderr and kept as the rows' `error` note.
 
 The candidates of a size run interleaved (one call each per round); figures are medians. The
 posteriors are checked against numpy's (1e-4).
@@ -20,6 +24,7 @@ Run: python -m benchmarks persistence --sizes 1e4,1e5 --repeats 5
 from __future__ import annotations
 
 import math
+import sys
 
 import jax
 import numpy as np
@@ -31,6 +36,7 @@ from ._harness import Row, bare_kernel, median, time_interleaved
 
 STEPS = 128
 NUMPY_FEATURES = 100_000
+REFERENCE_FEATURES = 20_000
 EPOCH = 1_700_000_000
 PARAMETERS = {"lambda_l": 1e-7, "lambda_u": 1e-4, "P_M": 0.2, "P_F": 0.05}
 _EIN = [(-1) ** (k + 1) / (k * math.factorial(k)) for k in range(1, 15)]
@@ -88,6 +94,35 @@ def numpy_filter(times, states, query):
     return np.exp(log_query - np.logaddexp(log_ratio, log_s))
 
 
+def reference_filter(times, states, query):
+    """Posterior at `query` of every feature in float64 with scipy's E1: S itself (not its
+    logarithm) is representable here (lambda_l t <= 0.25), so the vanishing probabilities are
+    plain differences."""
+    from scipy.special import exp1
+
+    lambda_l, lambda_u = PARAMETERS["lambda_l"], PARAMETERS["lambda_u"]
+    p_m, p_f = PARAMETERS["P_M"], PARAMETERS["P_F"]
+    norm = math.log(lambda_u / lambda_l)
+
+    def survival(elapsed):
+        elapsed = np.maximum(elapsed, 0.0)
+        safe = np.where(elapsed > 0, elapsed, 1.0)
+        return np.where(elapsed > 0, (exp1(lambda_l * safe) - exp1(lambda_u * safe)) / norm, 1.0)
+
+    start = times[:, 0].astype(np.float64)
+    previous = np.ones(len(times))
+    log_ratio = np.full(len(times), -np.inf)
+    hit_ratio, miss_ratio = math.log(p_f) - math.log1p(-p_m), math.log1p(-p_f) - math.log(p_m)
+    for step in range(times.shape[1]):
+        now = survival(times[:, step] - start)
+        with np.errstate(divide="ignore"):
+            vanished = np.log(previous - now)
+        log_ratio = (np.where(states[:, step] == 1, hit_ratio, miss_ratio)
+                     + np.logaddexp(log_ratio, vanished))
+        previous = now
+    return np.exp(np.log(survival(query - start)) - np.logaddexp(log_ratio, np.log(previous)))
+
+
 def run(sizes, repeats) -> list[Row]:
     rows = []
     model = tj.models.persistence(**PARAMETERS)
@@ -102,12 +137,19 @@ def run(sizes, repeats) -> list[Row]:
         calls["numpy"] = lambda: numpy_filter(times[:subset], states[:subset], query)
         first = {name: time_interleaved({name: calls[name]}, 1)[name][0]
                  for name in ("fit+predict", "kernel")}
-        np.testing.assert_allclose(np.asarray(calls["fit+predict"]())[:subset], calls["numpy"](),
+        posterior = np.asarray(calls["fit+predict"]())
+        np.testing.assert_allclose(posterior[:subset], calls["numpy"](),
                                    atol=1e-4, err_msg=f"persistence at {features} features")
+        checked = min(features, REFERENCE_FEATURES)
+        error = float(np.abs(posterior[:checked]
+                             - reference_filter(times[:checked], states[:checked], query)).max())
+        print(f"persistence: {features:.0e} features: largest |float32 - float64 reference| = "
+              f"{error:.2e} (first {checked} features)", file=sys.stderr, flush=True)
         seconds = time_interleaved(calls, repeats)
         numpy_runs = [s * scale for s in seconds["numpy"]]
         notes = {"steps": STEPS, "padded_features": bucket(features),
-                 "numpy_features": subset, "device": str(jax.devices()[0]), "repeats": repeats}
+                 "numpy_features": subset, "device": str(jax.devices()[0]), "repeats": repeats,
+                 "error": error, "reference_features": checked}
         for case in ("fit+predict", "kernel"):
             rows.append(Row("persistence", case, features, STEPS, first[case],
                             median(seconds[case]), median(numpy_runs), seconds[case], numpy_runs,
