@@ -212,7 +212,7 @@ def _print_table(lines: list[tuple]) -> None:
 
 
 def run(sizes, repeats) -> list[Row]:
-    from tempjax.datasets.simulate import ROUTE_DEFAULTS
+    from tempjax.cli._names import ROUTE_DEFAULTS
     from tempjax.models import registry
 
     rows, lines = [], []
