@@ -16,9 +16,9 @@ their pure-JAX kernels, which compute the same results up to float32 rounding, s
 (the Monte-Carlo keys: the same distribution, from other random numbers). Other platforms (GPUs)
 always run the pure-JAX kernels.
 
-Where the default device is the CPU, concrete (numpy) inputs need no XLA around a kernel: `vote_on_host`
-runs the vote on the host arrays as they are, into arrays the device adopts (no padding to a shape
-bucket, no copies, nothing compiled).
+Where the default device is the CPU, concrete (numpy) inputs need no XLA around a kernel:
+`vote_on_host` runs the vote on the host arrays as they are, into arrays the device adopts (no
+padding to a shape bucket, no copies, nothing compiled).
 """
 from __future__ import annotations
 
@@ -80,7 +80,8 @@ def vote_on_host(dx: np.ndarray, mask: np.ndarray, group: np.ndarray, maps: int,
     (column k of row r belongs to map r * maps + group[k], groups in [0, maps)). Returns
     (shift [R * maps] float32, winner [R * maps] int32, histogram [R * maps, bins] int32,
     inliers [R, K] bool) as numpy arrays a CPU device adopts without a copy, or, where a
-    match's dx is not finite, the flat index of the first such match (nothing voted)."""
+    match's dx is not finite, the flat index of the first such match (checked in the pass that
+    votes)."""
     _require()
     rows, width = dx.shape
     results = (aligned_empty((rows * maps,), np.float32), aligned_empty((rows * maps,), np.int32),

@@ -1,10 +1,11 @@
 // CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
 // states (sliding average), the histogram vote, the per-map selection of the strategies and their
 // Monte-Carlo keys (the exponential race, with tempjax's own counter-based generator and
-// logarithm). Called from compiled JAX code through the XLA FFI; each computes what its pure-JAX
-// counterpart computes (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py),
-// which serves other platforms and installs built without a C++ compiler; the Monte-Carlo keys
-// follow the same distribution, from other random numbers.
+// logarithm). Called from compiled JAX code through the XLA FFI (the vote also from Python on
+// host arrays: `vote` of the extension module); each computes what its pure-JAX counterpart
+// computes (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py), which serves
+// other platforms and installs built without a C++ compiler; the Monte-Carlo keys follow the
+// same distribution, from other random numbers.
 //
 // Built by the package build (setup.py) into Python extension modules, one per instruction set
 // (x86-64-v4, x86-64-v3, baseline; one plain build elsewhere), each holding the FFI handlers as
@@ -222,10 +223,13 @@ int64_t RunEnd(const int32_t* column_map, int64_t run, int64_t end) {
 // histogram (copies: kCopies * (bins + 1) ints; the extra bin takes the entries that are not
 // matches, so the loop has no branch), so that the increments do not wait on each other.
 constexpr int kCopies = 4;
-// Returns false, counting nothing more, at a map outside [0, maps).
+// Returns false, counting nothing more, at a map outside [0, maps). Sets non_finite where the dx
+// of a match counted is not finite.
 bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_t* column_map,
            bool single_map, int64_t maps, int64_t begin, int64_t end, int32_t* counts,
-           int32_t* copies) {
+           int32_t* copies, bool& non_finite) {
+  constexpr float kLargest = std::numeric_limits<float>::max();
+  uint8_t bad = 0;
   const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
   const VoteRule local = rule;  // in registers: the stores below cannot alias it
   const int32_t width = local.bins + 1;
@@ -238,7 +242,10 @@ bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
     int32_t* map_counts = counts + static_cast<int64_t>(map) * local.bins;
     if (stop - run < 64) {  // too short to pay for the copies
       for (int64_t k = run; k < stop; ++k)
-        if (matched[k]) ++map_counts[local.Bin(dx[k])];
+        if (matched[k]) {
+          ++map_counts[local.Bin(dx[k])];
+          bad |= !(std::fabs(dx[k]) <= kLargest);
+        }
       run = stop;
       continue;
     }
@@ -249,8 +256,10 @@ bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
       // Every bin computed, then selected: a load only where matched is a masked load, which
       // some CPUs (AMD Zen 1) run at a fraction of the speed of a plain one.
       for (int64_t j = 0; j < size; ++j) {
-        const int32_t bin = local.Bin(dx[start + j]);
+        const float value = dx[start + j];
+        const int32_t bin = local.Bin(value);
         block_bins[j] = matched[start + j] ? bin : local.bins;
+        bad |= matched[start + j] & !(std::fabs(value) <= kLargest);
       }
       int64_t j = 0;
       for (; j + kCopies <= size; j += kCopies)
@@ -261,6 +270,7 @@ bool Count(const VoteRule& rule, const float* dx, const bool* mask, const int32_
       for (int copy = 0; copy < kCopies; ++copy) map_counts[bin] += copies[copy * width + bin];
     run = stop;
   }
+  non_finite |= bad != 0;
   return true;
 }
 
@@ -327,13 +337,14 @@ void Inliers(const VoteRule& rule, const float* dx, const bool* mask, const int3
 // The histogram vote of tempjax.heading.vote: dx and mask [R, K] (rows x width); map of column
 // k in row r: r * maps + group[k] (column_map). Writes shift and winner [R * maps], histogram
 // [R * maps, bins], inliers [R, K]; returns false where a map is outside [0, maps) (maps >= 1,
-// bins >= 1). Rows are split over the threads; a row, when there are fewer rows than threads
-// (the map layout: one row of every map's matches), is split by columns.
+// bins >= 1), and sets non_finite where the dx of a match is not finite. Rows are split over
+// the threads; a row, when there are fewer rows than threads (the map layout: one row of every
+// map's matches), is split by columns.
 template <typename Pool>
 bool VoteRows(Pool& pool, const float* all_dx, const bool* all_mask, int64_t rows, int64_t width,
               const int32_t* column_map, int64_t maps, int64_t bins, float bin_width,
               float tolerance, int64_t min_inliers, float* shift_out, int32_t* winner_out,
-              int32_t* histogram_out, bool* inliers_out) {
+              int32_t* histogram_out, bool* inliers_out, bool& non_finite) {
   const int32_t centre_bin = static_cast<int32_t>(bins / 2);
   const VoteRule rule{static_cast<int32_t>(bins), centre_bin, bin_width, bin_width / 2.0f,
                       static_cast<float>(centre_bin), static_cast<float>(bins - 1), tolerance};
@@ -343,7 +354,7 @@ bool VoteRows(Pool& pool, const float* all_dx, const bool* all_mask, int64_t row
   const int64_t column_chunks = rows >= threads ? 1 : std::min<int64_t>(threads, width / 4096 + 1);
 
   // The maps index the histograms: one outside [0, maps) is an error, not a write out of bounds.
-  std::atomic<bool> out_of_range{false};
+  std::atomic<bool> out_of_range{false}, any_non_finite{false};
   // One row: counts, winners, inliers and shifts, with its columns in `column_chunks` parts.
   auto vote_row = [&](int64_t row, bool split) {
     const float* row_dx = all_dx + row * width;
@@ -357,9 +368,11 @@ bool VoteRows(Pool& pool, const float* all_dx, const bool* all_mask, int64_t row
     auto count_part = [&](int64_t part) {
       const auto [begin, end] = Range(width, parts, part);
       int32_t* counts = part == 0 ? row_counts : other_counts.get() + (part - 1) * slots;
+      bool part_non_finite = false;
       if (!Count(rule, row_dx, row_mask, column_map, maps == 1, maps, begin, end, counts,
-                 copies.get() + part * kCopies * (bins + 1)))
+                 copies.get() + part * kCopies * (bins + 1), part_non_finite))
         out_of_range = true;
+      if (part_non_finite) any_non_finite = true;
     };
     if (split) ForEachChunk(pool, parts, count_part); else count_part(0);
     if (out_of_range) return;
@@ -401,6 +414,7 @@ bool VoteRows(Pool& pool, const float* all_dx, const bool* all_mask, int64_t row
       for (int64_t row = begin; row < end; ++row) vote_row(row, false);
     });
   }
+  non_finite = any_non_finite;
   return !out_of_range;
 }
 
@@ -415,39 +429,13 @@ ffi::Error Vote(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dx, ffi::Buffer<ffi:
       mask.dimensions()[1] != shape[1] || group.dimensions().size() != 1 ||
       group.dimensions()[0] != shape[1] || maps < 1 || bins < 1)
     return ffi::Error::InvalidArgument("vote: dx and mask [R, K], group [K], maps >= 1, bins >= 1");
+  bool non_finite = false;  // unchecked inside compiled code, as the pure-JAX kernel
   if (!VoteRows(pool, dx.typed_data(), mask.typed_data(), shape[0], shape[1], group.typed_data(),
                 maps, bins, bin_width, tolerance, min_inliers, shift->typed_data(),
-                winner->typed_data(), histogram->typed_data(), inliers->typed_data()))
+                winner->typed_data(), histogram->typed_data(), inliers->typed_data(),
+                non_finite))
     return ffi::Error::InvalidArgument("vote: a match's map is outside [0, maps)");
   return ffi::Error::Success();
-}
-
-// The first index of a match (mask) whose dx is not finite in [0, count), or -1, split over the
-// threads of `pool`.
-template <typename Pool>
-int64_t FirstNonFiniteMatch(Pool& pool, const float* dx, const bool* mask, int64_t count) {
-  const uint8_t* matched = reinterpret_cast<const uint8_t*>(mask);  // vectorisable
-  const int64_t threads = std::max<int64_t>(pool.num_threads(), 1);
-  std::vector<int64_t> first(threads, -1);
-  ForEachChunk(pool, threads, [&](int64_t part) {
-    const auto [begin, end] = Range(count, threads, part);
-    constexpr int64_t kBlock = 1024;
-    for (int64_t start = begin; start < end; start += kBlock) {
-      const int64_t stop = std::min(end, start + kBlock);
-      uint8_t bad = 0;  // a block at a time without a branch, then the entry where one is bad
-      for (int64_t i = start; i < stop; ++i)
-        bad |= matched[i] & !(std::fabs(dx[i]) <= std::numeric_limits<float>::max());
-      if (!bad) continue;
-      for (int64_t i = start; i < stop; ++i)
-        if (matched[i] && !(std::fabs(dx[i]) <= std::numeric_limits<float>::max())) {
-          first[part] = i;
-          return;
-        }
-    }
-  });
-  for (int64_t index : first)
-    if (index >= 0) return index;
-  return -1;
 }
 
 #ifdef TEMPJAX_AVX512
@@ -1026,8 +1014,8 @@ class HostBuffer {
 // shift, winner, histogram, inliers): VoteRows on host buffers (dx float32 and mask bool
 // [rows * width], group int32 [width]; outputs shift float32 and winner int32 [rows * maps],
 // histogram int32 [rows * maps * bins], inliers bool [rows * width]) on `threads` threads, the
-// GIL released. First checks that every match's dx is finite: returns -1 once voted, else the
-// index of the first match whose dx is not (nothing voted).
+// GIL released. Returns -1, or where the dx of a match is not finite the index of the first such
+// match (the outputs then mean nothing).
 PyObject* HostVote(PyObject*, PyObject* args) {
   PyObject *dx_object, *mask_object, *group_object, *shift_object, *winner_object,
       *histogram_object, *inliers_object;
@@ -1057,22 +1045,28 @@ PyObject* HostVote(PyObject*, PyObject* args) {
   if (!histogram.ok()) return nullptr;
   const HostBuffer inliers(inliers_object, "inliers", 1, count, true);
   if (!inliers.ok()) return nullptr;
-  int64_t non_finite = -1;
+  int64_t first_non_finite = -1;
   bool in_range = true;
   Py_BEGIN_ALLOW_THREADS
   HostThreads pool(threads);
-  non_finite = FirstNonFiniteMatch(pool, dx.data<float>(), mask.data<bool>(), count);
-  if (non_finite < 0)
-    in_range = VoteRows(pool, dx.data<float>(), mask.data<bool>(), rows, width,
-                        group.data<int32_t>(), maps, bins, bin_width, tolerance, min_inliers,
-                        shift.data<float>(), winner.data<int32_t>(), histogram.data<int32_t>(),
-                        inliers.data<bool>());
+  bool non_finite = false;
+  in_range = VoteRows(pool, dx.data<float>(), mask.data<bool>(), rows, width,
+                      group.data<int32_t>(), maps, bins, bin_width, tolerance, min_inliers,
+                      shift.data<float>(), winner.data<int32_t>(), histogram.data<int32_t>(),
+                      inliers.data<bool>(), non_finite);
+  // Found only where the vote saw one (rare): one pass more.
+  for (int64_t i = 0; non_finite && i < count; ++i)
+    if (mask.data<bool>()[i] && !(std::fabs(dx.data<float>()[i]) <=
+                                   std::numeric_limits<float>::max())) {
+      first_non_finite = i;
+      break;
+    }
   Py_END_ALLOW_THREADS
   if (!in_range) {
     PyErr_SetString(PyExc_ValueError, "vote: a match's map is outside [0, maps)");
     return nullptr;
   }
-  return PyLong_FromLongLong(non_finite);
+  return PyLong_FromLongLong(first_non_finite);
 }
 
 PyObject* CpuVariants(PyObject*, PyObject*) {
