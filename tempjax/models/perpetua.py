@@ -89,10 +89,11 @@ def pair_weights(stats: PerpetuaStats):
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def simulate(stats: PerpetuaStats, families: Families, times, record: bool = True):
+def simulate(stats: PerpetuaStats, families: Families, times, record: bool = True,
+             unroll: int | bool = 1):
     """Switching of every pair along times [F, B, S] (B paths of S sub-steps from each feature's
     latest observation): (belief, mode) [S, F, B, P] of each pair at each sub-step, or only at the
-    last ([F, B, P]) where not `record`."""
+    last ([F, B, P]) where not `record`. `unroll`: sub-steps per iteration of the loop."""
     num_persistence = stats.persistence_pi.shape[1]
     pairs = stats.persistence_pi.shape[1] * stats.emergence_pi.shape[1]
     emergence_of = np.arange(pairs) // num_persistence
@@ -133,7 +134,8 @@ def simulate(stats: PerpetuaStats, families: Families, times, record: bool = Tru
     shape = times.shape[:2] + (pairs,)
     never = jnp.full(shape, jnp.nan, jnp.float32)
     initial = (jnp.broadcast_to(stats.mode[:, None, None], shape), never, never, never)
-    (mode, _, _, belief), recorded = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0))
+    (mode, _, _, belief), recorded = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0),
+                                                  unroll=unroll)
     return recorded if record else (belief, mode)
 
 
@@ -191,7 +193,9 @@ def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, 
     checkpoints = refine(jnp.stack([latest, time], axis=1), num_steps)       # [F, n + 1]
     paths = refine(jnp.stack([jnp.broadcast_to(latest[:, None], checkpoints.shape), checkpoints],
                              axis=-1), num_steps)                            # [F, n + 1, n + 1]
-    belief, _ = simulate(stats, families, paths, record=False)
+    # The sub-steps and checkpoints of one observation are few (num_steps + 1): unrolled, XLA fuses
+    # them into a few loops over the features instead of one small loop body per sub-step.
+    belief, _ = simulate(stats, families, paths, record=False, unroll=True)
     weights = pair_weights(stats)
     predictions = best(belief, weights)                                      # [F, n + 1]
     eps = stats.eps
@@ -213,7 +217,7 @@ def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, 
 
     (persistence, emergence, mode, switches), _ = jax.lax.scan(
         switch, (stats.persistence, stats.emergence, stats.mode, stats.switches),
-        (checkpoints.T, predictions.T))
+        (checkpoints.T, predictions.T), unroll=True)
     p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, False)
     persistence = mixture.observe(persistence, stats.persistence_prior, families.persistence,
                                   detected, time, p_miss, p_false, valid)
@@ -238,15 +242,30 @@ def _init(num_features, start, persistence_first, persistence_second, persistenc
         jnp.ones(start.shape, jnp.int32), start, p_miss, p_false, delta_low, delta_high, eps)
 
 
-def _update(stats: PerpetuaStats, obs, families: Families, num_steps: int):
-    def step(stats, row):
-        times, valid, states = row
-        if obs.group is not None:
-            times, valid = times[obs.group], valid[obs.group]
-        return observe(stats, families, num_steps, states == 1, times, valid), None
+# Features filtered together: a block's simulation stays in cache, and a block with no
+# observation at a step (padding, shorter histories) skips that step.
+_FEATURE_BLOCK = 1024
 
-    stats, _ = jax.lax.scan(step, stats, (obs.times.T, obs.mask.T, obs.states.T))
-    return stats
+
+def _update(stats: PerpetuaStats, obs, families: Families, num_steps: int):
+    features = len(obs.states)
+    block = _FEATURE_BLOCK if features % _FEATURE_BLOCK == 0 else features
+
+    def run(stats, times, valid, states):
+        def step(stats, row):
+            times, valid, states = row
+            return jax.lax.cond(jnp.any(valid), lambda s: observe(s, families, num_steps,
+                                                                  states == 1, times, valid),
+                                lambda s: s, stats), None
+
+        return jax.lax.scan(step, stats, (times.T, valid.T, states.T))[0]
+
+    arrays = (stats, obs.feature_times, obs.feature_mask, obs.states)
+    if block == features:
+        return run(*arrays)
+    blocks = jax.lax.map(lambda a: run(*a), jax.tree_util.tree_map(
+        lambda a: a.reshape((features // block, block) + a.shape[1:]), arrays))
+    return jax.tree_util.tree_map(lambda a: a.reshape((features,) + a.shape[2:]), blocks)
 
 
 @functools.lru_cache(maxsize=None)
