@@ -17,7 +17,7 @@ needs them (`update`), once per map. Event layout: every feature has its own tim
 one phasor per observation and period; a block of 256 features accumulates its sums [K, 256]
 over its observations, a few at a time, in registers and the L2 cache (`_event_sums`). The lean
 fit weighs each observation by x - p0, so one cos and one sin per observation and period give c;
-`update` keeps the signal and the balance sums apart (two of each).
+`update` keeps the signal and the balance sums apart (four sums of the same cos and sin).
 Batches of tiles or blocks run inside one compiled loop, so no [F, T, K] array ever exists, and
 the memory-lean `fremen_fit_predict` / `fremen_components(model, history)` keep only the selected
 components of every tile or block, never the [F, K] statistics.
