@@ -30,7 +30,8 @@ from .._time import earliest, to_offsets
 from .base import Kernel, TemporalModel, make_model
 from ._survival import LOG_HIGH, LOG_LOW, P_HIGH, P_LOW, SurvivalPrior, log_survival
 
-_CLOSE = jnp.float32(1e-8) + jnp.float32(1e-5)  # jnp.allclose's atol + rtol * 1
+# jnp.allclose's atol + rtol * 1, in numpy so that importing the module runs no JAX program.
+_CLOSE = np.float32(1e-8) + np.float32(1e-5)
 
 
 class FilterState(NamedTuple):
