@@ -338,6 +338,27 @@ def test_perpetua_matches_the_original_on_the_room_data(ref, split):
     np.testing.assert_array_equal(got["states"], expected["states"])
 
 
+def test_more_than_one_block_of_features_filters_each_feature_as_alone():
+    # 1100 features pad to 2048, two blocks of 1024 filtered in turn (the second holds 76 real
+    # features, shorter histories from step 3, then padding): every feature as if filtered alone.
+    rng = np.random.default_rng(7)
+    features, steps = 1100, 6
+    times = np.sort(rng.uniform(0, 20000, (features, steps)), axis=1).round(1)
+    states = np.where(rng.random((features, steps)) < 0.6, 1, 0)
+    mask = np.ones((features, steps), bool)
+    mask[1024:, 3:] = False
+    model = tj.models.perpetua(num_steps=2)
+    query = 30000.0
+    history = tj.History.from_events(times, states, mask=mask, origin=0)
+    together = np.asarray(model.predict(tj.fit(model, history), query)).reshape(features)
+    for row in (0, 1023, 1024, 1099):
+        alone = tj.History.from_events(times[row:row + 1], states[row:row + 1],
+                                       mask=mask[row:row + 1], origin=0)
+        expected = np.asarray(model.predict(tj.fit(model, alone), query)).reshape(1)
+        np.testing.assert_allclose(together[row], expected[0], atol=1e-6, err_msg=f"row {row}")
+    assert np.isfinite(together).all()
+
+
 # -- learned priors ------------------------------------------------------------------------------
 
 
