@@ -252,6 +252,9 @@ def test_prediction_times_far_from_the_reference_are_refused_with_the_range():
      r"regularization = 1e-10 is outside the supported range \[9.53674e-07, 3.40282e\+38\]"),
     (lambda: tj.models.hypertime(regularization=1e39), r"regularization = 1e\+39 is outside"),
     (lambda: tj.models.weighted_sum(w=1e-50), r"w = 1e-50 is outside the supported range"),
+    (lambda: tj.models.periodic(l2=3e38), r"l2 = 3e\+38 is outside the supported range"),
+    (lambda: tj.models.periodic(learning_rate=1e30),
+     r"learning_rate = 1e\+30 is outside the supported range"),
 ])
 def test_parameters_beyond_float32_are_refused_with_the_supported_range(build, match):
     with pytest.raises(ValueError, match=match):

@@ -79,6 +79,12 @@ class PeriodicStats(NamedTuple):
     frequencies: jax.Array
 
 
+# The supported l2 and learning_rate: beyond them the penalty's gradient (2 l2 a) or Adam's steps
+# overflow float32, and the scores are NaN.
+MAX_L2 = 1e30
+MAX_LEARNING_RATE = 1e4
+
+
 def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int = 150,
              learning_rate: float = 0.05, tolerance: float = 1e-6, check_every: int = 25,
              newton_steps: int = 8, max_period: int = 604800) -> TemporalModel:
@@ -86,9 +92,10 @@ def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int =
 
     order: number of frequencies K. shared: one set of frequencies per group of features observed at
     the same times (a local map). l2: weight of the squared coefficients (a Gaussian prior of
-    variance 1 / (2 l2) on each). steps, learning_rate, tolerance, check_every: the Adam budget, its
-    initial step, and the early stop (relative decrease of every feature's objective over
-    `check_every` steps below `tolerance`). newton_steps: Newton iterations on the coefficients.
+    variance 1 / (2 l2) on each; at most MAX_L2). steps, learning_rate, tolerance, check_every:
+    the Adam budget, its initial step (at most MAX_LEARNING_RATE), and the early stop (relative
+    decrease of every feature's objective over `check_every` steps below `tolerance`).
+    newton_steps: Newton iterations on the coefficients.
     max_period: seconds; the starting periods are FreMEn's candidates max_period // k.
     The state holds every observation (see the module's notes); its memory grows with the history.
     """
@@ -97,9 +104,11 @@ def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int =
         raise ValueError("order must be >= 1 (a model with no frequency is the mean)")
     if not isinstance(shared, (bool, np.bool_)):
         raise TypeError(f"shared must be True or False, got {shared!r}")
-    l2 = _checks.non_negative("l2", l2)
+    l2 = _checks.within("l2", l2, 0.0, MAX_L2)
     steps = _checks.count("steps", steps)
-    learning_rate = _checks.positive("learning_rate", learning_rate)
+    learning_rate = _checks.within("learning_rate", _checks.positive("learning_rate",
+                                                                     learning_rate),
+                                   0.0, MAX_LEARNING_RATE)
     tolerance = _checks.non_negative("tolerance", tolerance)
     check_every = _checks.count("check_every", check_every)
     if check_every == 0:
