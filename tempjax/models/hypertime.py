@@ -103,14 +103,20 @@ class _Settings(NamedTuple):
     regularization: float
 
 
+# Components per class: each one is a step of the compiled density and a [F, S, N, D] slice of
+# the EM's temporaries, so the program and its memory grow with them; EM steps: an int32 loop.
+MAX_COMPONENTS = 64
+_MAX_ITERATIONS = 2**31 - 1
+
+
 def hypertime(periods=2, components: int = 2, iterations: int = 30, shared: bool = False,
               max_period: int = 604800, regularization: float = 0.1) -> TemporalModel:
     """Warped hypertime model; predict gives P(state == +1 at t) [F].
 
     periods: K >= 1, the number of the strongest FreMEn periods used (candidates max_period // k),
-    or a sequence of periods in seconds, all used. components: C >= 1 Gaussians per class and
-    feature. iterations: EM steps (static). shared: the periods chosen per group of features
-    observed at the same times (a local map). regularization: variance added to every
+    or a sequence of periods in seconds, all used. components: C in [1, MAX_COMPONENTS] Gaussians
+    per class and feature. iterations: EM steps (static). shared: the periods chosen per group of
+    features observed at the same times (a local map). regularization: variance added to every
     covariance's diagonal (hypertime coordinates are in [-1, 1]): the smoothing bandwidth, 0.1
     about 1.2 h on a daily circle; smaller values follow shorter events and overfit more.
     The state holds every observation (see the module's notes); its memory grows with the history.
@@ -129,11 +135,13 @@ def hypertime(periods=2, components: int = 2, iterations: int = 30, shared: bool
         selected, select = len(candidates), False
         max_period = _checks.count("max_period", max_period)
     components = _checks.count("components", components)
-    if components < 1:
-        raise ValueError(f"components must be >= 1, got {components}")
+    if not 1 <= components <= MAX_COMPONENTS:
+        raise ValueError(f"components = {components} is outside the supported range "
+                         f"[1, {MAX_COMPONENTS}]")
     iterations = _checks.count("iterations", iterations)
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if not 1 <= iterations <= _MAX_ITERATIONS:
+        raise ValueError(f"iterations = {iterations} is outside the supported range "
+                         f"[1, {_MAX_ITERATIONS}]")
     if not isinstance(shared, (bool, np.bool_)):
         raise TypeError(f"shared must be True or False, got {shared!r}")
     regularization = _checks.within("regularization", regularization, *REGULARIZATION_RANGE)
