@@ -253,6 +253,32 @@ def test_tiles_order_features_stably_by_key(largest):
     np.testing.assert_array_equal(order, np.argsort(key, kind="stable"))
 
 
+@pytest.mark.parametrize("steps", [1, 3])
+def test_few_step_map_sums_equal_the_tiles(steps):
+    """update's elementwise sums of a few steps (the repeat loop's one-step update) equal the
+    tiles' products, with missed visits, invalid steps and features never matched."""
+    rng = np.random.default_rng(6)
+    features, maps = 300, 7
+    engine = tj.models.fremen(order=2).kernel.engine
+    group = rng.integers(0, maps, features).astype(np.int32)
+    mask = rng.random((maps, steps)) < 0.7
+    states = rng.choice(np.array([-1, 0, 1], np.int8), (features, steps))
+    states = np.where(mask[group], states, 0).astype(np.int8)
+    states[:20] = np.minimum(states[:20], 0)
+    obs = fremen_module.Observations(
+        jax.numpy.asarray(states), jax.numpy.asarray(rng.uniform(0, 1e6, (maps, steps)),
+                                                     dtype=np.float32),
+        jax.numpy.asarray(mask), jax.numpy.asarray(group))
+    signal, balance = fremen_module._direct_sums(obs, engine.table)
+    map_balance = fremen_module._map_balance(obs, engine.table)
+    tiles = fremen_module._tile_spectra(obs, engine.table,
+                                        lambda members, s, b: jax.numpy.moveaxis(s, -1, 1))
+    np.testing.assert_allclose(np.asarray(signal), np.asarray(tiles), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(balance), np.asarray(map_balance)[group], rtol=0,
+                               atol=1e-6)
+    assert np.abs(np.asarray(signal)[:20]).max() == 0 and np.abs(np.asarray(signal)).max() > 0.5
+
+
 @pytest.mark.parametrize("order", [1, 2, 3])     # streamed over the periods; lax.top_k
 def test_strongest_components_equal_top_k_with_ties(order):
     amplitude = np.random.default_rng(5).integers(0, 4, (300, 84)).astype(np.float32)

@@ -65,13 +65,18 @@ _FEATURE_BLOCK = 2048
 # each step's fusions evaluate its observations' phasors in registers (measured on the CPU: the
 # reduction of several weights is slower over 8 observations, and three times slower over 16).
 _EVENT_FEATURES = 256
+# Map layout: the most steps whose sums `update` forms elementwise (_direct_sums), as a
+# step of the repeat loop needs, rather than in tiles.
+_DIRECT_STEPS = 4
 _EVENT_STEPS = 8
 _EVENT_SHARED_STEPS = 4
 # The largest order and number of candidate periods for which _strongest streams over the periods
-# instead of calling lax.top_k: the loop is unrolled, and its size adds to the compile time
-# (about a second for order 2 of 84 periods).
+# instead of calling lax.top_k, and the periods per step of its loop (measured on the CPU: one
+# fused step of two periods is about 1.3 times as fast as one of a single period, more gain
+# nothing; a fully unrolled loop was three times as slow and compiled for a second more).
 _STREAMED_ORDER = 2
 _STREAMED_PERIODS = 128
+_STREAMED_UNROLL = 2
 
 
 class FremenStats(NamedTuple):
@@ -271,12 +276,15 @@ class _Engine:
                 return jnp.moveaxis(sums[0], -1, 0), jnp.moveaxis(sums[1], -1, 0)
             signal, balance = _event_spectra(obs, self.table, weights, rows)
         else:
-            # A feature never matched adds nothing to its signal sums: it needs no tile row.
-            map_balance = _map_balance(obs, self.table)
-            signal = _tile_spectra(obs, self.table,
-                                   lambda members, signal, balance: jnp.moveaxis(signal, -1, 1),
-                                   positives > 0, map_balance)
-            balance = map_balance[obs.group]
+            if obs.times.shape[1] <= _DIRECT_STEPS:
+                signal, balance = _direct_sums(obs, self.table)
+            else:
+                # A feature never matched adds nothing to its signal sums: it needs no tile row.
+                map_balance = _map_balance(obs, self.table)
+                signal = _tile_spectra(obs, self.table,
+                                       lambda members, signal, balance: jnp.moveaxis(signal, -1, 1),
+                                       positives > 0, map_balance)
+                balance = map_balance[obs.group]
         return FremenStats(stats.count + count, stats.positives + positives,
                            stats.signal + signal, stats.balance + balance)
 
@@ -287,8 +295,14 @@ class _Engine:
 
     def components(self, stats: FremenStats) -> _Fitted:
         def kept(s):
-            mean, scale, signal, balance = _columns(s)
-            return _select(mean, _coefficients(mean, scale, signal, balance), self.order)
+            # In the stored layout: only the amplitudes [B, K] are turned features-last for the
+            # selection, and only the kept coefficients are gathered.
+            mean, scale = _factors(s.count, s.positives)
+            coefficients = (s.signal - mean[:, None, None] * s.balance) * scale[:, None, None]
+            amplitude = jnp.sqrt(coefficients[:, 0] ** 2 + coefficients[:, 1] ** 2)
+            index = _strongest(amplitude.T, self.order).T                   # [B, J]
+            return _Fitted(mean, index, jnp.take_along_axis(coefficients, index[:, None, :],
+                                                            axis=2))
         return _blocks(kept, stats)
 
     def spectrum(self, stats: FremenStats) -> _Fitted:
@@ -450,9 +464,10 @@ def _strongest(amplitude, order: int):
     """Indices [..., order, C] of the largest values along axis -2 (the periods of C features), in
     decreasing order, the lower index first among equals (as lax.top_k).
 
-    Up to _STREAMED_ORDER components of up to _STREAMED_PERIODS periods, one pass over the periods
+    Up to _STREAMED_ORDER components of up to _STREAMED_PERIODS periods, a loop over the periods
     keeps a sorted list of the best `order` values of every feature: elementwise across features,
-    it fuses into one loop, about five times as fast as lax.top_k on the CPU.
+    each step is one fused loop, faster than lax.top_k on the CPU, and the program does not grow
+    with the periods (so neither does its compile time).
     """
     periods = amplitude.shape[-2]
     features = amplitude.shape[:-2] + amplitude.shape[-1:]
@@ -460,15 +475,19 @@ def _strongest(amplitude, order: int):
         return jnp.zeros(amplitude.shape[:-2] + (0,) + amplitude.shape[-1:], jnp.int32)
     if order > _STREAMED_ORDER or periods > _STREAMED_PERIODS:
         return jnp.moveaxis(lax.top_k(jnp.moveaxis(amplitude, -2, -1), order)[1], -1, -2)
-    best = [jnp.full(features, -jnp.inf, amplitude.dtype)] * order
-    index = [jnp.zeros(features, jnp.int32)] * order
-    for k in range(periods):
-        value = amplitude[..., k, :]
+
+    def step(k, lists):
+        best, index = lists
+        value = lax.dynamic_index_in_dim(amplitude, k, amplitude.ndim - 2, keepdims=False)
         # best is sorted decreasingly, so `above` is False, then True along the list: the value
         # enters where it first beats an entry (strictly, so an equal earlier period stays ahead)
         # and pushes the rest down by one.
         above = [value > b for b in best]
-        best, index = zip(*[_insert(above, j, value, k, best, index) for j in range(order)])
+        return tuple(zip(*[_insert(above, j, value, k, best, index) for j in range(order)]))
+
+    start = ((jnp.full(features, -jnp.inf, amplitude.dtype),) * order,
+             (jnp.zeros(features, jnp.int32),) * order)
+    _, index = lax.fori_loop(0, periods, step, start, unroll=_STREAMED_UNROLL)
     return jnp.stack(index, axis=-2)
 
 
@@ -656,6 +675,25 @@ def _map_balance(obs: Observations, table: PeriodTable):
 
     sums = lax.map(batch, jnp.arange(batches))
     return sums.reshape((batches * per_batch,) + sums.shape[2:])[:maps]
+
+
+def _direct_sums(obs: Observations, table: PeriodTable):
+    """Map layout, a few steps: signal sum x e^{jwt} and balance sum e^{jwt} [F, 2, K] from one
+    phasor per map, period and step ([G, 2, K, T]), gathered for every feature and weighed
+    elementwise (a tile's product would cost its sort and gathers for as little arithmetic)."""
+    column = PeriodTable(*(np.asarray(field)[:, None] for field in table))   # [K, 1]
+    phasors = jnp.stack(unit_phasor(reduced_angle(obs.times[:, None, :], column)), axis=1)
+    map_balance = sum(jnp.where(obs.mask[:, None, None, t], phasors[..., t], 0.0)
+                      for t in range(obs.times.shape[1]))
+    # Both are formed once per map: fused into the gathers, XLA would evaluate every phasor
+    # once per feature.
+    phasors, map_balance = lax.optimization_barrier((phasors, map_balance))
+    signal = 0.0
+    for t in range(obs.times.shape[1]):
+        # states are 0 wherever an observation is not valid: x = 0 there.
+        positive = (obs.states[:, t] == 1).astype(jnp.float32)[:, None, None]
+        signal = signal + positive * jnp.take(phasors[..., t], obs.group, axis=0, mode="clip")
+    return signal, jnp.take(map_balance, obs.group, axis=0, mode="clip")
 
 
 def _spectral_sums(weights, times, table: PeriodTable):
