@@ -13,7 +13,9 @@ Kernels. Map layout: a tile is up to 256 features of one local map, whose phasor
 computed once and enter a [2K, T] x [T, features] product (periods-major, so every later stage
 runs along contiguous features); a feature never matched needs no tile row at all. The sums
 e^{jwt} come from one more row of the same product (the tile's mask), or, where every feature
-needs them (`update`), once per map. Event layout: every feature has its own times, so there is
+needs them (`update`), once per map. An `update` of a few steps (the repeat loop's one-step
+update) needs no tiles: one phasor per map, period and step, gathered and weighed for every feature
+(_direct_sums). Event layout: every feature has its own times, so there is
 one phasor per observation and period; a block of 256 features accumulates its sums [K, 256]
 over its observations, a few at a time, in registers and the L2 cache (`_event_sums`). The lean
 fit weighs each observation by x - p0, so one cos and one sin per observation and period give c;
