@@ -7,6 +7,8 @@ weeks, states -1/0/+1 at random (detected = +1), one parameter set for all featu
 - `fit+predict`: `tj.fit(model, history)` then `model.predict(state, t)` (one time), what a user
   calls: validation (including the time-order check), padding and transfers included.
 - `kernel`: `model.kernel.update` + `model.kernel.predict` compiled together on device arrays.
+  On a CPU the update is the C++ kernel (tempjax/_native/persistence.h) where it is built, the
+  pure-JAX lax.scan with TEMPJAX_NATIVE=0 (run both to compare them).
 - numpy: the same (log-ratio) recursion, vectorised over the features with a loop over the 128
   steps, in float64, with the same log E1 (series for x <= 1, the Abramowitz-Stegun rational form
   above; float64 keeps enough digits in the difference of log S values that it needs no Simpson

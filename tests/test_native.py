@@ -400,6 +400,8 @@ def test_code_lowered_for_a_gpu_has_no_cpu_kernel():
     history = tj.History.from_maps(np.zeros((3, 4)), np.ones((30, 4), np.int8),
                                    np.arange(30) % 3)
     observations = base.device_observations(history, 32, 0)
+    persistence = tj.models.persistence()
+    persistence_stats = persistence.init(30).stats
     n_best = strategies.parse("n_best:3")
     functions = {
         "monte_carlo": (lambda s, g: strategies.monte_carlo(s, 5, jax.random.key(0), g,
@@ -410,6 +412,7 @@ def test_code_lowered_for_a_gpu_has_no_cpu_kernel():
                  (scores, scores > 0)),
         "sliding_average": (lambda obs: model.kernel.update(model.kernel.init(32), obs),
                             (observations,)),
+        "persistence": (persistence.kernel.update, (persistence_stats, observations)),
     }
     for name, (function, arguments) in functions.items():
         for platform_name, expected in (("cuda", False), ("cpu", _native.available())):

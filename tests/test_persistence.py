@@ -1,9 +1,18 @@
 """The persistence filter against the original Python implementation and a float64 recursion."""
+import sys
+
+import jax
 import numpy as np
 import pytest
 
 import tempjax as tj
+from tempjax import _native
 from tempjax._special import log_e1
+from tempjax._time import bucket
+from tempjax.models import base
+
+# The module (tj.models.persistence is its model factory).
+persistence_module = sys.modules["tempjax.models.persistence"]
 
 special = pytest.importorskip("scipy.special")
 
@@ -255,3 +264,69 @@ def test_supported_range_edges_match_float64():
     for lambda_l, lambda_u in [(1e-6, 1.01e-6), (1e-50, 1e-30)]:
         actual, expected = _posterior_and_float64(lambda_l, lambda_u)
         np.testing.assert_allclose(actual, expected, atol=5e-5)
+
+
+def _random_history(layout, rng, num_features=70, num_steps=40):
+    """Random histories (masked steps, sparse and dense features, per-feature parameters)."""
+    scale = np.where(np.arange(num_features) % 3 == 0, 6e4, 3e6)[:, None]
+    if layout == "events":
+        times = 1.7e9 + np.sort(rng.uniform(0, 1, (num_features, num_steps)), axis=1) * scale
+        mask = rng.random(times.shape) < 0.8
+        states = rng.choice([-1, 0, 1], times.shape, p=[0.2, 0.3, 0.5])
+        return lambda steps: tj.History.from_events(times[:, steps], states[:, steps],
+                                                    mask[:, steps], origin=1_700_000_000)
+    maps = 5
+    visits = 1.7e9 + np.sort(rng.uniform(0, 1, (maps, num_steps)), axis=1) * scale[:maps]
+    visit_mask = rng.random(visits.shape) < 0.8
+    feature_map = rng.integers(0, maps, num_features)
+    states = rng.choice([-1, 0, 1], (num_features, num_steps), p=[0.2, 0.3, 0.5])
+    return lambda steps: tj.History.from_maps(visits[:, steps], states[:, steps], feature_map,
+                                              visit_mask[:, steps], origin=1_700_000_000)
+
+
+def _random_model(rng, num_features):
+    lambda_l = 10.0 ** rng.uniform(-8, -4, num_features)
+    return tj.models.persistence(lambda_l, lambda_l * 10.0 ** rng.uniform(0.1, 4, num_features),
+                                 rng.uniform(0.05, 0.4, num_features),
+                                 rng.uniform(0.01, 0.2, num_features))
+
+
+@pytest.mark.skipif(not _native.available(), reason="the C++ kernels are not loaded")
+@pytest.mark.parametrize("layout", ["events", "maps"])
+@pytest.mark.parametrize("initialized", [False, True])
+def test_the_cpp_update_equals_the_scan(layout, initialized):
+    rng = np.random.default_rng(11)
+    history = _random_history(layout, rng)(slice(None))
+    features = history.num_features
+    model = _random_model(rng, features)
+    start = (1.7e9 - rng.uniform(0, 1e5, features)) if initialized else None
+    state = model.init(features, initialization_time=start)
+    reference = history.origin if state.reference is None else state.reference
+    obs = base.device_observations(history, bucket(features), reference)
+    native = jax.jit(persistence_module._update_native)(state.stats, obs)
+    scan = jax.jit(persistence_module._update_scan)(state.stats, obs)
+    for name in ("start", "latest"):
+        np.testing.assert_array_equal(np.asarray(getattr(native, name)),
+                                      np.asarray(getattr(scan, name)), err_msg=name)
+    for name in ("log_survival", "log_ratio"):
+        np.testing.assert_allclose(np.asarray(getattr(native, name)),
+                                   np.asarray(getattr(scan, name)), rtol=1e-5, atol=1e-5,
+                                   err_msg=name)
+    offsets = jax.numpy.asarray([0.0, 3e6, 1e7], jax.numpy.float32) + float(
+        np.nanmax(np.asarray(scan.latest)))
+    np.testing.assert_allclose(np.asarray(persistence_module._predict(native, offsets)),
+                               np.asarray(persistence_module._predict(scan, offsets)), atol=1e-5)
+
+
+@pytest.mark.parametrize("layout", ["events", "maps"])
+def test_updates_in_pieces_equal_the_batch(layout):
+    rng = np.random.default_rng(12)
+    pieces = _random_history(layout, rng)
+    model = _random_model(rng, 70)
+    batch = tj.fit(model, pieces(slice(None)))
+    state = model.init(70)
+    for steps in (slice(0, 13), slice(13, 14), slice(14, 40)):
+        state = model.update(state, pieces(steps))
+    query = 1.7e9 + 4e6
+    np.testing.assert_allclose(np.asarray(model.predict(state, query)),
+                               np.asarray(model.predict(batch, query)), atol=1e-5)

@@ -1,7 +1,7 @@
 """C++ CPU kernels, called from compiled JAX code through the XLA FFI, for the passes XLA:CPU
 runs far below memory speed: the sliding average's per-map weighted sum (a gather fused into a
-reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, and
-the Monte-Carlo keys (the exponential race).
+reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, the
+Monte-Carlo keys (the exponential race), and the persistence filter's update (a scan).
 
 The kernels are compiled by the package build (setup.py) into extension modules of this package,
 one per instruction set: `_kernels` (the baseline: x86-64, or the plain build on other
@@ -41,7 +41,7 @@ from .._aligned import aligned_empty
 _BASELINE = "_kernels"
 _VARIANTS = {"x86-64-v4": "_kernels_v4", "x86-64-v3": "_kernels_v3"}
 _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempjax_keep_f32",
-            "tempjax_monte_carlo_keys", "tempjax_segment_sizes")
+            "tempjax_monte_carlo_keys", "tempjax_segment_sizes", "tempjax_persistence")
 _lock = threading.Lock()
 _loaded: bool | None = None
 _variant: str | None = None
@@ -169,6 +169,21 @@ def segment_sizes(segment: jax.Array, count: int):
     results = (jax.ShapeDtypeStruct((count,), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
     return _ffi.ffi_call("tempjax_segment_sizes", results, vmap_method="sequential")(
         segment.astype(jnp.int32))
+
+
+def persistence(times: jax.Array, mask: jax.Array, states: jax.Array, group: jax.Array | None,
+                stats: tuple) -> tuple:
+    """The persistence filter's update (`tempjax.models.persistence`): times float32 and mask
+    bool [G, T], states int8 [F, T], group int32 [F] (the row of every feature) or None (G = F,
+    row f is feature f), and `stats` the 11 [F] float32 arrays of a PersistenceStats in its field
+    order. Returns the updated (start, latest, log_survival, log_ratio), [F] float32 each."""
+    _require()
+    features = states.shape[0]
+    group = jnp.zeros((0,), jnp.int32) if group is None else group.astype(jnp.int32)
+    result = jax.ShapeDtypeStruct((features,), jnp.float32)
+    return tuple(_ffi.ffi_call("tempjax_persistence", (result,) * 4, vmap_method="sequential")(
+        times.astype(jnp.float32), mask.astype(jnp.bool_), states.astype(jnp.int8), group,
+        *(value.astype(jnp.float32) for value in stats)))
 
 
 def _require() -> None:

@@ -907,6 +907,8 @@ ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
 
 }  // namespace
 
+#include "persistence.h"  // the persistence filter's update (uses ParallelFor)
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_weighted_by_group, WeightedByGroup,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
@@ -1128,6 +1130,8 @@ PyMODINIT_FUNC TEMPJAX_INIT(TEMPJAX_MODULE)(void) {
                 reinterpret_cast<void*>(&tempjax_segment_sizes)) == 0 &&
       AddTarget(targets, "tempjax_monte_carlo_keys",
                 reinterpret_cast<void*>(&tempjax_monte_carlo_keys)) == 0 &&
+      AddTarget(targets, "tempjax_persistence",
+                reinterpret_cast<void*>(&tempjax_persistence)) == 0 &&
       PyModule_AddObject(module, "targets", targets) == 0;
   if (!ok ||
       PyModule_AddStringConstant(module, "variant", TEMPJAX_STRING(TEMPJAX_VARIANT)) < 0) {

@@ -24,6 +24,9 @@ Order matters: observations are folded in time order. Within a history every fea
 must not decrease along the step axis, and an update may not contain observations older than the
 state's latest one (nor older than the initialization time): both are a ValueError, never a silent
 reordering. Equal times are allowed (their order does not change the posterior).
+
+On a CPU the update runs as a C++ kernel (tempjax/_native) where it is built; elsewhere, and with
+TEMPJAX_NATIVE=0, as a lax.scan over the steps. Both compute the recursion above in float32.
 """
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _checks
+from .. import _checks, _native
 from .._special import log1mexp, log_e1
 from .._time import to_absolute
 from ..history import History, Observations
@@ -211,6 +214,21 @@ def _init(num_features: int, start, **parameters) -> PersistenceStats:
 
 
 def _update(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
+    if not _native.available():
+        return _update_scan(stats, obs)
+    return jax.lax.platform_dependent(stats, obs, cpu=_update_native, default=_update_scan)
+
+
+def _update_native(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
+    # The C++ kernel (tempjax/_native/persistence.h): the same recursion in float32, with fewer
+    # transcendental functions per step than the scan's fusions, over blocks of features in
+    # vector registers (benchmarks/bench_persistence.py compares the two).
+    start, latest, log_s, log_ratio = _native.persistence(obs.times, obs.mask, obs.states,
+                                                          obs.group, tuple(stats))
+    return stats._replace(start=start, latest=latest, log_survival=log_s, log_ratio=log_ratio)
+
+
+def _update_scan(stats: PersistenceStats, obs: Observations) -> PersistenceStats:
     constants = prior(stats)
 
     def at(elapsed):
