@@ -22,6 +22,8 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 SOURCE = "tempjax/_native/kernels.cc"
+# The headers it includes: a change to one of them rebuilds the extension.
+HEADERS = ("tempjax/_native/persistence.h",)
 PACKAGE = "tempjax._native"
 
 # (module, variant, flags), the longest to compile first (the variants compile in parallel).
@@ -64,7 +66,8 @@ def extensions() -> list[Extension]:
               "the C++ kernels are not built (tempjax will run its pure-JAX kernels)")
         return []
     variants = X86_64_VARIANTS if is_x86_64() else (("_kernels", "plain", []),)
-    return [Extension(f"{PACKAGE}.{module}", [SOURCE], include_dirs=[str(include)],
+    return [Extension(f"{PACKAGE}.{module}", [SOURCE], depends=list(HEADERS),
+                      include_dirs=[str(include)],
                       define_macros=[("TEMPJAX_MODULE", module), ("TEMPJAX_VARIANT", variant)],
                       extra_compile_args=FLAGS + flags, language="c++", optional=True)
             for module, variant, flags in variants]
@@ -94,7 +97,7 @@ class BuildKernels(build_ext):
         text = f'#include "{Path(SOURCE).resolve().as_posix()}"\n'
         if not variant.is_file() or variant.read_text() != text:
             variant.write_text(text)
-        ext.sources, ext.depends = [str(variant)], [SOURCE]
+        ext.sources, ext.depends = [str(variant)], [SOURCE, *HEADERS]
         super().build_extension(ext)
 
 
