@@ -80,3 +80,19 @@ def test_an_empty_leaf_takes_the_rate_of_its_ancestor():
 def test_bad_parameters_name_themselves(params, name):
     with pytest.raises(ValueError, match=name):
         tj.models.adaptive_histogram(**params)
+
+
+@pytest.mark.parametrize("depth", [1, 3, 6])
+def test_more_times_than_bins_give_each_time_its_bins_prediction(depth):
+    # Up to 2**depth times follow only their own bins through the tree; more take every bin's
+    # prediction once: both give every time the same score.
+    history, times, states = history_with_rates(
+        lambda hour: np.where((hour >= 7) & (hour < 9), 0.9, 0.2), days=15, step=600.0)
+    model = tj.models.adaptive_histogram(period=DAY, depth=depth, min_observations=3)
+    state = tj.fit(model, history)
+    query = np.random.default_rng(depth).uniform(0, 2 * DAY, (1 << depth) + 3)
+    together = np.asarray(model.predict(state, query))
+    apart = np.concatenate([np.asarray(model.predict(state, query[i:i + 2]))
+                            for i in range(0, len(query), 2)], axis=1)
+    np.testing.assert_array_equal(together, apart)
+    assert len(np.unique(together)) > 1  # the bins differ: the comparison sees their order

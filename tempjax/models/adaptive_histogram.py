@@ -64,19 +64,31 @@ def adaptive_histogram(period: float = 604800.0, depth: int = 8, min_observation
     bin_of, init, update = _bin_counts(AdaptiveHistogramStats, period, bin_width, bins)
 
     def predict(stats: AdaptiveHistogramStats, offsets: jax.Array) -> jax.Array:
-        return jnp.take(leaf_rates(stats, min_observations, z), bin_of(offsets), axis=1)
+        query = bin_of(offsets)
+        if query.shape[0] <= bins:
+            return leaf_rates(stats, query, min_observations, z)
+        # More times than bins: every bin once, then each time's.
+        every = leaf_rates(stats, jnp.arange(bins, dtype=jnp.int32), min_observations, z)
+        return jnp.take(every, query, axis=1)
 
     params = {"period": period, "depth": depth, "min_observations": min_observations, "z": z}
     return make_model("adaptive_histogram", params, Kernel(init, update, predict))
 
 
-def leaf_rates(stats: AdaptiveHistogramStats, min_observations: int, z: float) -> jax.Array:
-    """[F, B] the prediction of every base bin: the rate of the leaf holding it (module notes)."""
-    observed = stats.observed.astype(jnp.float32)
-    matched = stats.matched.astype(jnp.float32)
-    levels = [(observed, matched, jnp.zeros(observed.shape, bool))]  # base bins: never split
-    while levels[-1][0].shape[1] > 1:
-        n, k, split = levels[-1]
+def leaf_rates(stats: AdaptiveHistogramStats, bins: jax.Array, min_observations: int,
+               z: float) -> jax.Array:
+    """[F, Q] the prediction of the base bins `bins` [Q] int32: the rate of the leaf holding each
+    (module notes).
+
+    One loop step per level, so that the program does not grow with the depth: the nodes of
+    level l fill the first B >> l columns of arrays of one width (the rest is not read).
+    Splits only propagate upwards, so the leaf holding a bin is the highest unsplit node above
+    it, and its rate (an empty node taking its parent's) is that of the first node with
+    observations from the leaf up: the first level, going up, whose parent is split and which
+    holds observations, else the root's. Only the asked bins follow their nodes.
+    """
+    def merge(l, n, k, split, rate):
+        # Level l ([F, W] nodes in the first columns) into level l + 1 ([F, W / 2]).
         n1, n2, k1, k2 = n[:, 0::2], n[:, 1::2], k[:, 0::2], k[:, 1::2]
         pooled = (k1 + k2) / jnp.maximum(n1 + n2, 1.0)
         p1, p2 = k1 / jnp.maximum(n1, 1.0), k2 / jnp.maximum(n2, 1.0)
@@ -84,18 +96,31 @@ def leaf_rates(stats: AdaptiveHistogramStats, min_observations: int, z: float) -
         # |p1 - p2| > z sqrt(variance), squared; equal rates (variance 0 included) never split.
         differ = (p1 - p2) ** 2 > z * z * variance
         enough = (n1 >= min_observations) & (n2 >= min_observations)
-        levels.append((n1 + n2, k1 + k2, (enough & differ) | split[:, 0::2] | split[:, 1::2]))
-    # Top down: every node's rate (an empty node takes its parent's), and the rate of the leaf
-    # above each node (a node whose parent is split is a leaf or below one).
-    n, k, _ = levels[-1]
-    rate = jnp.where(n > 0, k / jnp.maximum(n, 1.0), 0.5)
-    leaf = rate
-    for level in range(len(levels) - 2, -1, -1):
-        n, k, _ = levels[level]
-        parent_split = jnp.repeat(levels[level + 1][2], 2, axis=1)
-        rate = jnp.where(n > 0, k / jnp.maximum(n, 1.0), jnp.repeat(rate, 2, axis=1))
-        leaf = jnp.where(parent_split, rate, jnp.repeat(leaf, 2, axis=1))
-    return leaf
+        parent = (enough & differ) | split[:, 0::2] | split[:, 1::2]
+        # rate: the bin's leaf rate once found, -1 (no rate is negative) before.
+        node_rate = jnp.where(n > 0, k / jnp.maximum(n, 1.0), -1.0)
+        take = jnp.take(parent, bins >> (l + 1), axis=1) & (rate < 0)
+        rate = jnp.where(take, jnp.take(node_rate, bins >> l, axis=1), rate)
+        return n1 + n2, k1 + k2, parent, rate
+
+    depth = stats.observed.shape[1].bit_length() - 1
+    carry = (stats.observed.astype(jnp.float32), stats.matched.astype(jnp.float32),
+             jnp.zeros(stats.observed.shape, bool),  # base bins are never split
+             jnp.full((stats.observed.shape[0], bins.shape[0]), -1.0))
+    # The widest level, half of the work, at its own width: the loop keeps one width, so each of
+    # its levels costs as much as its first. The loop's body is traced on two columns or more:
+    # depth 1 leaves its one level to it.
+    first = 1 if depth > 1 else 0
+    if first:
+        carry = merge(0, *carry)
+
+    def level(l, carry):
+        n, k, split, rate = merge(l, *carry)
+        return jnp.tile(n, 2), jnp.tile(k, 2), jnp.tile(split, 2), rate
+
+    n, k, _, rate = jax.lax.fori_loop(first, depth, level, carry)
+    root = jnp.where(n[:, :1] > 0, k[:, :1] / jnp.maximum(n[:, :1], 1.0), 0.5)
+    return jnp.where(rate < 0, root, rate)
 
 
 register(ModelSpec(
