@@ -47,6 +47,11 @@ def _ros_missing() -> str | None:
         return f"rospy/genpy cannot be imported ({error}); .ci/run installs Debian's ROS 1"
     if shutil.which("rosmaster") is None:
         return "rosmaster is not on PATH (Debian: apt-get install ros-core)"
+    from tempjax.ros.environment import header_definition
+    try:
+        header_definition()
+    except ImportError as error:
+        return str(error)
     return None
 
 

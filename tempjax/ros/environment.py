@@ -7,7 +7,10 @@ from pathlib import Path
 
 # Debian's ROS 1 packages install the Python modules for the system Python and the message
 # definitions under /usr/share/<package>/msg.
-DEBIAN_PACKAGES = "python3-rospy python3-genpy ros-core python3-sensor-msgs python3-geometry-msgs"
+# (ros-std-msgs: the .msg definitions, std_msgs/Header.msg among them, that the generated messages
+# include; the python3-* message packages hold only the generated modules.)
+DEBIAN_PACKAGES = ("python3-rospy python3-genpy ros-core ros-std-msgs python3-sensor-msgs "
+                   "python3-geometry-msgs")
 _HINT = (f"ROS 1 is not installed (Debian: apt-get install {DEBIAN_PACKAGES}); for a virtual "
          "environment, make /usr/lib/python3/dist-packages visible to it (e.g. a .pth file "
          "holding that line)")
