@@ -57,6 +57,60 @@ def test_online_updates_with_the_observations_before_each_step(series):
         assert result.predictions["sliding_average"][f, t] == pytest.approx(expected, abs=1e-6)
 
 
+def _step_by_step(model, training, targets, observations, step):
+    """The online predictions the plain way: at every step, the whole history windowed, each
+    target of the step predicted on its own from the state before the step's observations."""
+    state = tj.fit(model, training)
+    start = min(targets.times[targets.mask].min(), observations.times[observations.mask].min())
+    stop = max(targets.times[targets.mask].max(), observations.times[observations.mask].max())
+    predicted = np.zeros(targets.times.shape, np.float32)
+    for low in np.arange(start, stop + step, step):
+        inside = targets.mask & (targets.times >= low) & (targets.times < low + step)
+        for f, t in zip(*np.nonzero(inside)):
+            predicted[f, t] = np.asarray(model.predict(state, targets.times[f, t]))[f]
+        chunk = observations.window(low, low + step)
+        if chunk.num_observations:
+            state = model.update(state, chunk)
+    return predicted
+
+
+def test_online_steps_match_the_plain_loop_over_many_blocks(series):
+    training, later = series
+    rng = np.random.default_rng(1)
+    begin = training.times[training.mask].max()
+    # More steps than one block of cut observations, several observations and targets per step.
+    step = (later.times[later.mask].max() - begin) / 150
+    times = np.sort(rng.uniform(begin + 1.0, begin + 150 * step, (3, 400)), axis=1)
+    observed = tj.History.from_events(times, rng.choice([-1, 1], (3, 400)),
+                                      mask=rng.random((3, 400)) < 0.9)
+    models = {"sliding": tj.models.sliding_average(3 * 3600.0), "persistence": tj.models.persistence(),
+              "fremen": tj.models.fremen(order=2), "histogram": tj.models.time_histogram(86400.0,
+                                                                                         3600.0)}
+    result = tj.evaluation.predictive(models, training, later, observations=observed, step=step)
+    for name, model in models.items():
+        np.testing.assert_allclose(result.predictions[name],
+                                   _step_by_step(model, training, later, observed, step),
+                                   atol=1e-6, err_msg=name)
+
+
+def test_room_prefix_matches_the_plain_loop(data):
+    folder = data / "perpetua_room"
+    models = {"sliding": tj.models.sliding_average(60.0), "persistence": tj.models.persistence()}
+    result = tj.evaluation.published.room(folder, models, test_duration=300.0)
+    training = tj.datasets.read_presence_sequence(folder / "train_3h.npz")
+    shift = training.truth.times[training.truth.mask].max() + 0.5
+    testing = tj.datasets.read_presence_sequence(folder / "test_3h.npz", shift=shift)
+    truth = testing.truth
+    grid = (np.abs(np.mod(truth.times - shift, 10.0)) < 1e-6) & (truth.times < shift + 300.0)
+    targets = tj.History.from_events(np.where(grid & truth.mask, truth.times, 0.0), truth.states,
+                                     mask=grid & truth.mask)
+    assert targets.num_observations == 8 * 30
+    for name, model in models.items():
+        expected = _step_by_step(model, training.detections, targets,
+                                 testing.detections.before(shift + 300.0), 10.0)
+        np.testing.assert_allclose(result.predictions[name], expected, atol=1e-6, err_msg=name)
+
+
 def test_scores_that_are_not_probabilities_get_no_brier(series):
     training, later = series
     row = tj.evaluation.predictive([tj.models.sum()], training, later).rows[0]

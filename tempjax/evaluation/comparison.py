@@ -13,6 +13,7 @@ from ..models.base import ModelState, TemporalModel, fit
 from .metrics import brier_score, classification, log_loss, roc_auc
 
 _QUERY_BLOCK = 4096  # prediction times per call (scores [F, block] at a time)
+_STEP_BLOCK = 64  # online steps whose observations are cut from the whole history at once
 
 
 class PredictiveScores(NamedTuple):
@@ -110,37 +111,61 @@ def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], tr
 def predict_at(model: TemporalModel, state: ModelState, targets: History, where=None):
     """[F, T] float32 predictions of `model` in `state` at the time of every valid observation of
     `targets` (restricted to `where` [F, T] if given); 0 elsewhere."""
-    times = targets.times
     valid = targets.mask if where is None else targets.mask & where
-    predicted = np.zeros(times.shape, np.float32)
-    query = np.unique(times[valid])
-    position = np.searchsorted(query, times)
-    features = np.broadcast_to(np.arange(times.shape[0])[:, None], times.shape)
-    for start in range(0, len(query), _QUERY_BLOCK):
-        block = query[start:start + _QUERY_BLOCK]
-        scores = np.asarray(model.predict(state, block))
-        inside = valid & (position >= start) & (position < start + len(block))
-        predicted[inside] = scores[features[inside], position[inside] - start]
+    features, steps = np.nonzero(valid)
+    predicted = np.zeros(targets.times.shape, np.float32)
+    predicted[features, steps] = _scores(model, state, features, targets.times[features, steps])
     return predicted
 
 
+def _scores(model, state, features, times) -> np.ndarray:
+    """[N] float32 scores of `model` in `state` for feature features[n] at times[n] (absolute
+    seconds), each distinct time predicted once."""
+    query, position = np.unique(times, return_inverse=True)
+    scores = np.zeros(len(times), np.float32)
+    for start in range(0, len(query), _QUERY_BLOCK):
+        block = query[start:start + _QUERY_BLOCK]
+        inside = (position >= start) & (position < start + len(block))
+        predicted = np.asarray(model.predict(state, block))
+        scores[inside] = predicted[features[inside], position[inside] - start]
+    return scores
+
+
 def _filtered(model, state, targets: History, observations: History, step: float):
-    """Predictions of each target from the state updated with the observations before its step."""
+    """Predictions of each target from the state updated with the observations before its step.
+
+    Steps are [edges[k], edges[k + 1]), edges = start + k step (start: the earliest target or
+    observation). Each step's targets and observations are found once, before the loop: the
+    targets sorted by step, the observations cut from the history a block of steps at a time, so
+    that a step costs its own observations rather than a pass over the whole history.
+    """
     target_times, observed_times = targets.times[targets.mask], observations.times[
         observations.mask]
     if target_times.size == 0:
         return np.zeros(targets.times.shape, np.float32)
     start = min(target_times.min(), observed_times.min(initial=np.inf))
     stop = max(target_times.max(), observed_times.max(initial=-np.inf))
+    lows = np.arange(start, stop + step, step)
+    edges = np.append(lows, lows[-1] + step)
+    features, columns = np.nonzero(targets.mask)
+    times = targets.times[features, columns]
+    # side="right": a target on an edge belongs to the step that edge begins.
+    steps = np.searchsorted(edges, times, side="right") - 1
+    order = np.argsort(steps, kind="stable")
+    features, columns, times = features[order], columns[order], times[order]
+    bounds = np.searchsorted(steps[order], np.arange(len(edges)))  # step k: bounds[k]:bounds[k+1]
     predicted = np.zeros(targets.times.shape, np.float32)
-    for low in np.arange(start, stop + step, step):
-        high = low + step
-        inside = (targets.times >= low) & (targets.times < high)
-        if (inside & targets.mask).any():
-            predicted += predict_at(model, state, targets, where=inside)
-        chunk = observations.window(low, high)
-        if chunk.num_observations:
-            state = model.update(state, chunk)
+    for k in range(len(lows)):
+        if k % _STEP_BLOCK == 0:
+            block = observations.window(edges[k], edges[min(k + _STEP_BLOCK, len(lows))])
+        here = slice(bounds[k], bounds[k + 1])
+        if bounds[k] < bounds[k + 1]:
+            predicted[features[here], columns[here]] = _scores(model, state, features[here],
+                                                               times[here])
+        if block.num_observations:
+            chunk = block.window(edges[k], edges[k + 1])
+            if chunk.num_observations:
+                state = model.update(state, chunk)
     return predicted
 
 
