@@ -4,8 +4,11 @@
 // with log S from log E1 (tempjax/_special.py's series and rational form), the vanishing
 // probability of a short interval by Simpson's rule on the prior's density, the start set by the
 // first valid observation: the pure-JAX kernel's recursion, branches and float32 storage, with
-// fewer transcendental functions per step (one logarithm for log S, Simpson's sum in linear space
-// relative to e^(-lambda_l t)), which changes results by float32 roundings.
+// fewer transcendental functions per step, which changes results by float32 roundings: one
+// logarithm and one division for log S, computed only at steps where an interval is long (a
+// short one needs none; log S at the latest observation is caught up later), Simpson's sum in
+// linear space relative to e^(-lambda_l t), folded into the logaddexp with one exponential and
+// one logarithm, the density's exponential shared with the next step's Simpson middle.
 //
 // Features step together in blocks of one vector register (GCC vector extensions: 16 lanes with
 // AVX-512, 8 with AVX, 4 with SSE), with vectorisable log / exp of their own (libm's are scalar
@@ -53,14 +56,11 @@ typedef int32_t Vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
 
-// Natural logarithm, within 1 ulp (Cephes' logf): -inf at 0, NaN below 0 and for NaN, +inf at +inf;
-// subnormals are scaled into the normal range first.
-[[gnu::always_inline]] inline Vf Log(Vf x) {
-  const Vi subnormal = x < std::numeric_limits<float>::min();
-  const Vf scaled = Select(subnormal, x * 8388608.0f, x);  // 2^23
-  const Vi bits = (Vi)scaled;
-  Vi exponent = ((bits >> 23) & 0xff) - 126;  // x = m 2^exponent, m in [0.5, 1)
-  exponent = subnormal ? exponent - 23 : exponent;
+// Natural logarithm (Cephes' logf, within 1 ulp) of a positive finite x whose bits are those of
+// a normal float32 divided by 2^adjust (adjust 23 for a subnormal scaled by 2^23, else 0).
+[[gnu::always_inline]] inline Vf LogCore(Vf x, Vi adjust) {
+  const Vi bits = (Vi)x;
+  Vi exponent = ((bits >> 23) & 0xff) - 126 - adjust;  // x = m 2^exponent, m in [0.5, 1)
   Vf m = (Vf)((bits & 0x007fffff) | 0x3f000000);
   const Vi low = m < 0.707106781186547524f;
   exponent = low ? exponent - 1 : exponent;
@@ -78,20 +78,34 @@ constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
   y = y * m * z;
   const Vf e = __builtin_convertvector(exponent, Vf);
   y = y + e * -2.12194440e-4f - 0.5f * z;
-  Vf result = m + y + e * 0.693359375f;
+  return m + y + e * 0.693359375f;
+}
+
+// log x for a normal finite x > 0 (arguments known to be, such as 1 + y for y in [0, 1]).
+[[gnu::always_inline]] inline Vf LogNormal(Vf x) { return LogCore(x, Vi{}); }
+
+// log x for a finite x > 0, subnormals included (scaled into the normal range first).
+[[gnu::always_inline]] inline Vf LogPositive(Vf x) {
+  const Vi subnormal = x < std::numeric_limits<float>::min();
+  return LogCore(Select(subnormal, x * 8388608.0f, x), subnormal & 23);  // 2^23
+}
+
+// Natural logarithm, within 1 ulp: -inf at 0, NaN below 0 and for NaN, +inf at +inf.
+[[gnu::always_inline]] inline Vf Log(Vf x) {
+  Vf result = LogPositive(x);
   result = Select(x == kInf, Splat(kInf), result);
   result = Select(x == 0.0f, Splat(-kInf), result);
   return Select((x < 0.0f) | (x != x), Splat(kNan), result);
 }
 
-// e^x within 1-2 ulp (Cephes' expf); 0 below -87.3 (float32's normal range), +inf above 88.7.
-[[gnu::always_inline]] inline Vf Exp(Vf x) {
-  const Vf clamped = Max(Min(x, Splat(88.0f)), Splat(-88.0f));
-  const Vf t = clamped * 1.44269504088896341f + 0.5f;
+// e^x (Cephes' expf, within 1-2 ulp) for x in [-88, 88]; below -87.3 (float32's normal range)
+// a subnormal, or 0 where the scale 2^n is 2^-127 (its exponent field 0).
+[[gnu::always_inline]] inline Vf ExpCore(Vf x) {
+  const Vf t = x * 1.44269504088896341f + 0.5f;
   Vi n = __builtin_convertvector(t, Vi);  // truncates: floor below
   n = (__builtin_convertvector(n, Vf) > t) ? n - 1 : n;
   const Vf nf = __builtin_convertvector(n, Vf);
-  const Vf r = clamped - nf * 0.693359375f + nf * 2.12194440e-4f;
+  const Vf r = x - nf * 0.693359375f + nf * 2.12194440e-4f;
   Vf p = Splat(1.9875691500e-4f);
   p = p * r + 1.3981999507e-3f;
   p = p * r + 8.3334519073e-3f;
@@ -99,15 +113,32 @@ constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
   p = p * r + 1.6666665459e-1f;
   p = p * r + 5.0000001201e-1f;
   p = p * r * r + r + 1.0f;
-  Vf result = p * (Vf)((n + 127) << 23);
+  return p * (Vf)((n + 127) << 23);
+}
+
+// e^x; 0 below -87.3 (float32's normal range), +inf above 88.7, NaN for NaN.
+[[gnu::always_inline]] inline Vf Exp(Vf x) {
+  Vf result = ExpCore(Max(Min(x, Splat(88.0f)), Splat(-88.0f)));
   result = Select(x > 88.7228391f, Splat(kInf), result);
   result = Select(x < -87.3365447f, Splat(0.0f), result);
   return Select(x != x, x, result);
 }
 
-// e^x - 1 to a float32 rounding relative to itself: a Taylor polynomial of degree 8 for |x| <=
-// 1/2 (next term < 1e-8 relative), e^x - 1 beyond.
-[[gnu::always_inline]] inline Vf Expm1(Vf x) {
+// e^x for x <= 0 or -inf (not NaN), without Exp's checks (below -87.3 a subnormal or 0).
+[[gnu::always_inline]] inline Vf ExpNonPositive(Vf x) { return ExpCore(Max(x, Splat(-88.0f))); }
+
+// e^x for |x| <= 0.1: Taylor's polynomial of degree 5 (next term < 2e-9 relative).
+[[gnu::always_inline]] inline Vf ExpSmall(Vf x) {
+  Vf p = Splat(1.0f / 120.0f);
+  p = p * x + 1.0f / 24.0f;
+  p = p * x + 1.0f / 6.0f;
+  p = p * x + 0.5f;
+  p = p * x + 1.0f;
+  return p * x + 1.0f;
+}
+
+// (e^x - 1) / x for |x| <= 1/2: Taylor's polynomial of degree 7 (next term < 1e-8 relative).
+[[gnu::always_inline]] inline Vf Expm1OverX(Vf x) {
   Vf p = Splat(1.0f / 40320.0f);
   p = p * x + 1.0f / 5040.0f;
   p = p * x + 1.0f / 720.0f;
@@ -115,72 +146,99 @@ constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
   p = p * x + 1.0f / 24.0f;
   p = p * x + 1.0f / 6.0f;
   p = p * x + 0.5f;
-  p = p * x + 1.0f;
-  return Select(Abs(x) <= 0.5f, p * x, Exp(x) - 1.0f);
+  return p * x + 1.0f;
 }
 
-// log(1 + y), y >= 0 (Goldberg's correction of the rounding of 1 + y).
-[[gnu::always_inline]] inline Vf Log1p(Vf y) {
-  const Vf u = y + 1.0f;
-  const Vf d = u - 1.0f;
-  return Select(d == 0.0f, y, Log(u) * (y / Select(d == 0.0f, Splat(1.0f), d)));
+// e^x - 1 to a float32 rounding relative to itself: the polynomial for |x| <= 1/2, e^x - 1 beyond.
+[[gnu::always_inline]] inline Vf Expm1(Vf x) {
+  return Select(Abs(x) <= 0.5f, Expm1OverX(x) * x, Exp(x) - 1.0f);
+}
+
+// 1 - e^-y for y >= 0 given e^-y (`exp_minus_y`), as -Expm1(-y) (its polynomial only where a
+// lane needs it).
+[[gnu::always_inline]] inline Vf OneMinusExpMinus(Vf y, Vf exp_minus_y) {
+  const Vi small = y <= 0.5f;
+  const Vf result = 1.0f - exp_minus_y;
+  return Any(small) ? Select(small, Expm1OverX(-y) * y, result) : result;
 }
 
 // log(1 - e^x) for x <= 0 (_special.log1mexp).
 [[gnu::always_inline]] inline Vf Log1mexp(Vf x) { return Log(-Expm1(Min(x, Splat(0.0f)))); }
 
-// jnp.logaddexp.
+// jnp.logaddexp; log1p(e^-|a - b|) as log(1 + e^-|a - b|), which is within a float32 rounding
+// of 1 absolutely.
 [[gnu::always_inline]] inline Vf LogAddExp(Vf a, Vf b) {
   const Vf delta = a - b;
-  return Select(delta != delta, a + b, Max(a, b) + Log1p(Exp(-Abs(delta))));
+  return Select(delta != delta, a + b,
+                Max(a, b) + LogNormal(1.0f + ExpNonPositive(-Abs(delta))));
 }
 
-// E1(x) = a e^c, given log x: (a, c) of _special.log_e1's series (x <= 1: c = 0) or rational
-// form (x > 1: c = -x - log x), so that log E1(x) = log a + c.
+// E1(x) = (n / d) e^c, given log x and u = 1 / max(x, 1): (n, d, c) of _special.log_e1's
+// series (x <= 1: d = 1, c = 0) or rational form (x > 1: c = -x - log x), so that
+// log E1(x) = log(n / d) + c.
 struct E1Parts {
-  Vf a, c;
+  Vf n, d, c;
 };
 
-[[gnu::always_inline]] inline E1Parts E1(Vf x, Vf log_x) {
+[[gnu::always_inline]] inline E1Parts E1(Vf x, Vf log_x, Vf u) {
+  // The series' terms beyond x^10 / (10 10!) are below 3e-9 for x <= 1.
   static constexpr float kEin[] = {1.0f, -1.0f / 4.0f, 1.0f / 18.0f, -1.0f / 96.0f,
                                    1.0f / 600.0f, -1.0f / 4320.0f, 1.0f / 35280.0f,
-                                   -1.0f / 322560.0f, 1.0f / 3265920.0f, -1.0f / 36288000.0f,
-                                   1.0f / 439084800.0f, -1.0f / 5748019200.0f,
-                                   1.0f / 80951270400.0f, -1.0f / 1220496076800.0f};
+                                   -1.0f / 322560.0f, 1.0f / 3265920.0f, -1.0f / 36288000.0f};
   const Vi small = x <= 1.0f;
   const Vf below = Min(x, Splat(1.0f));
-  Vf ein = Splat(kEin[13]);
-  for (int k = 12; k >= 0; --k) ein = ein * below + kEin[k];
+  Vf ein = Splat(kEin[9]);
+  for (int k = 8; k >= 0; --k) ein = ein * below + kEin[k];
   const Vf series = -0.5772156649015329f - Min(log_x, Splat(0.0f)) + below * ein;
-  const Vf u = 1.0f / Max(x, Splat(1.0f));
   const Vf numerator = (((0.2677737343f * u + 8.6347608925f) * u + 18.0590169730f) * u +
                         8.5733287401f) * u + 1.0f;
   const Vf denominator = (((3.9584969228f * u + 21.0996530827f) * u + 25.6329561486f) * u +
                           9.5733223454f) * u + 1.0f;
-  return {Select(small, series, numerator / denominator), Select(small, Splat(0.0f), -x - log_x)};
+  return {Select(small, series, numerator), Select(small, Splat(1.0f), denominator),
+          Select(small, Splat(0.0f), -x - log_x)};
 }
 
-// The prior's constants of a block of features; spread = lambda_u - lambda_l.
+// The prior's constants of a block of features; spread = lambda_u - lambda_l, inverse_l and
+// inverse_u = 1 / lambda_l and 1 / lambda_u (+inf and 0 where a rate is 0 or +inf in float32).
 struct Prior {
-  Vf lambda_l, lambda_u, log_lambda_l, log_lambda_u, log_norm, spread;
+  Vf lambda_l, lambda_u, log_lambda_l, log_lambda_u, log_norm, spread, inverse_l, inverse_u;
 };
 
-// log S(elapsed) for elapsed > 0 where `positive` (0 elsewhere), given log elapsed:
-// log(E1(lambda_l t) - E1(lambda_u t)) - log_norm = c_l + log(a_l - a_u e^(c_u - c_l)) - log_norm
-// (c_u <= c_l), the persistence module's log E1 difference with one logarithm.
+// log S(elapsed) for elapsed > 0 where `positive` (0 elsewhere), given log elapsed and
+// 1 / elapsed: log(E1(lambda_l t) - E1(lambda_u t)) - log_norm
+// = c_l + log((n_l d_u - n_u d_l e^(c_u - c_l)) / (d_l d_u)) - log_norm (c_u <= c_l), the
+// persistence module's log E1 difference with one logarithm and one division.
 [[gnu::always_inline]] inline Vf LogSurvival(Vi positive, Vf elapsed, Vf log_elapsed,
-                                             const Prior& prior) {
-  const E1Parts low = E1(prior.lambda_l * elapsed, prior.log_lambda_l + log_elapsed);
-  const E1Parts high = E1(prior.lambda_u * elapsed, prior.log_lambda_u + log_elapsed);
-  const Vf value = low.c + Log(low.a - high.a * Exp(high.c - low.c));
+                                             Vf inverse, const Prior& prior) {
+  // 1 / max(lambda t, 1) as min(1, (1 / lambda) (1 / t)), which is 1 where a product is NaN.
+  const E1Parts low = E1(prior.lambda_l * elapsed, prior.log_lambda_l + log_elapsed,
+                         Min(Splat(1.0f), prior.inverse_l * inverse));
+  const E1Parts high = E1(prior.lambda_u * elapsed, prior.log_lambda_u + log_elapsed,
+                          Min(Splat(1.0f), prior.inverse_u * inverse));
+  const Vf value = low.c + Log((low.n * high.d - high.n * low.d * Exp(high.c - low.c)) /
+                               (low.d * high.d));
   return Select(positive, Min(value - prior.log_norm, Splat(0.0f)), Splat(0.0f));
 }
 
-// f(t) ln(lambda_u / lambda_l) e^(lambda_l t) = (1 - e^-(lambda_u - lambda_l) t) / t, t > 0: the
-// prior's density without the factor e^(-lambda_l t) (taken out of Simpson's sum, where it would
-// underflow).
-[[gnu::always_inline]] inline Vf ScaledDensity(Vf elapsed, const Prior& prior) {
-  return -Expm1(-prior.spread * elapsed) / elapsed;
+// log S(elapsed), 0 for elapsed <= 0 (or NaN).
+[[gnu::always_inline]] inline Vf SurvivalAt(Vf elapsed, const Prior& prior) {
+  const Vi positive = elapsed > 0.0f;
+  const Vf safe = Select(positive, elapsed, Splat(1.0f));
+  return LogSurvival(positive, safe, Log(safe), 1.0f / safe, prior);
+}
+
+// The prior's density at elapsed t > 0 without its factor e^(-lambda_l t) / ln(lambda_u /
+// lambda_l), f(t) ln(lambda_u / lambda_l) e^(lambda_l t) = (1 - e^(-(lambda_u - lambda_l) t)) / t
+// (`value`; the factor taken out of Simpson's sum, where it would underflow), given 1 / t, and
+// `root` = e^(-(lambda_u - lambda_l) t / 2), whose products give the density between two times.
+struct Density {
+  Vf value, root;
+};
+
+[[gnu::always_inline]] inline Density DensityAt(Vf elapsed, Vf inverse, const Prior& prior) {
+  const Vf y = prior.spread * elapsed;
+  const Vf root = ExpNonPositive(-0.5f * y);
+  return {OneMinusExpMinus(y, root * root) * inverse, root};
 }
 
 constexpr float kShort = 0.2f;  // persistence._SHORT
@@ -213,18 +271,25 @@ void Block(const Arrays& a, int64_t begin, int count) {
                         : feature[lane];
   }
   const Vf lambda_l = Load(a.lambda_l, feature), lambda_u = Load(a.lambda_u, feature);
-  const Prior prior{lambda_l, lambda_u, Load(a.log_lambda_l, feature),
-                    Load(a.log_lambda_u, feature), Load(a.log_norm, feature),
-                    lambda_u - lambda_l};
+  const Prior prior{lambda_l,
+                    lambda_u,
+                    Load(a.log_lambda_l, feature),
+                    Load(a.log_lambda_u, feature),
+                    Load(a.log_norm, feature),
+                    lambda_u - lambda_l,
+                    1.0f / lambda_l,
+                    1.0f / lambda_u};
   const Vf hit_ratio = Load(a.log_hit_ratio, feature), miss_ratio = Load(a.log_miss_ratio, feature);
   Vf start = Load(a.start, feature), latest = Load(a.latest, feature);
   Vf log_s = Load(a.log_survival, feature), log_ratio = Load(a.log_ratio, feature);
+  Vi stale{};  // lanes whose log_s is not yet log S(latest - start)
   // The scaled density at the latest observation (at elapsed 1 where none is positive, as the
   // pure-JAX kernel's log f).
-  Vf density;
+  Density density;
   {
     const Vf elapsed = latest - start;
-    density = ScaledDensity(Select(elapsed > 0.0f, elapsed, Splat(1.0f)), prior);
+    const Vf safe = Select(elapsed > 0.0f, elapsed, Splat(1.0f));
+    density = DensityAt(safe, 1.0f / safe, prior);
   }
   alignas(64) float tile_times[kTile][kLanes];
   alignas(64) int32_t tile_valid[kTile][kLanes];
@@ -253,38 +318,63 @@ void Block(const Arrays& a, int64_t begin, int count) {
       const Vf elapsed = times - new_start;
       const Vi positive = elapsed > 0.0f;
       const Vf safe = Select(positive, elapsed, Splat(1.0f));
-      const Vf log_s_now = LogSurvival(positive, safe, Log(safe), prior);
-      const Vf density_now = ScaledDensity(safe, prior);
+      const Vf inverse = 1.0f / safe;
+      const Density density_now = DensityAt(safe, inverse, prior);
       // log(S(earlier) - S(later)) for earlier = latest - start, later = elapsed (log_vanished):
       // Simpson's rule on the density over a short interval, the difference of log S otherwise;
-      // each computed only where a lane needs it.
+      // each computed only where a lane needs it, and folded into logaddexp(r, .).
       const Vf earlier = latest - new_start;
       const Vf gap = elapsed - earlier;
       const Vi is_short = valid & (gap > 0.0f) & (gap < kShort * earlier) &
                           (gap * prior.lambda_l < kShort);
       const Vi is_long = valid & ~is_short;
-      Vf vanished = Splat(0.0f);
+      Vf sum_ratio = log_ratio;  // logaddexp(r, vanished)
       if (Any(is_short)) {
-        // (gap / 6) (f(earlier) + 4 f(middle) + f(later)), with e^(-lambda_l later) /
-        // ln(lambda_u / lambda_l) taken out: the scaled densities times e^(lambda_l (later - t)),
-        // at most e^0.2 on a short interval.
+        // (gap / 6) (f(earlier) + 4 f(middle) + f(later)) = g e^k, k = -lambda_l later - log_norm:
+        // the scaled densities times e^(lambda_l (later - t)), at most e^0.2 on a short
+        // interval; e^(lambda_l gap / 2) by a polynomial (its argument is below 0.1), the
+        // middle's density from the roots at both ends.
         const Vf middle = Select(is_short, 0.5f * (earlier + elapsed), Splat(1.0f));
-        const Vf half = Exp(0.5f * prior.lambda_l * Select(is_short, gap, Splat(0.0f)));
-        const Vf sum = half * (half * density + 4.0f * ScaledDensity(middle, prior)) + density_now;
-        const Vf simpson = Log(Select(is_short, gap, Splat(6.0f)) / 6.0f * sum) -
-                           prior.lambda_l * safe - prior.log_norm;
-        vanished = Select(is_short, simpson, vanished);
+        const Vf short_gap = Select(is_short, gap, Splat(0.0f));
+        const Vf half = ExpSmall(0.5f * prior.lambda_l * short_gap);
+        const Vf density_middle =
+            OneMinusExpMinus(prior.spread * middle, density.root * density_now.root) / middle;
+        const Vf g = short_gap * (1.0f / 6.0f) *
+                     (half * (half * density.value + 4.0f * density_middle) + density_now.value);
+        const Vf k = -(prior.lambda_l * safe + prior.log_norm);
+        // logaddexp(r, log g + k) = r + log(1 + g e^-q) for q = r - k >= 0, k + log(e^q + g)
+        // below: one exponential and one logarithm (of a number in (0, 1.3]; q = -inf gives
+        // log g + k, q = +inf gives +inf, NaN stays NaN).
+        const Vf q = log_ratio - k;
+        const Vf e = ExpNonPositive(-Abs(q));
+        const Vi above = q >= 0.0f;
+        const Vf sum =
+            Select(above, log_ratio, k) + LogPositive(Select(above, g * e + 1.0f, e + g));
+        sum_ratio = Select(is_short, Select(q != q, q, sum), sum_ratio);
       }
-      if (Any(is_long))
-        vanished = Select(is_long, log_s + Log1mexp(log_s_now - log_s), vanished);
-      const Vf new_ratio = Select(hit, hit_ratio, miss_ratio) + LogAddExp(log_ratio, vanished);
+      if (Any(is_long)) {
+        // log S at both ends: a step with only short intervals leaves log S stale (it needs
+        // none), computed here where a long interval needs it, or at the end.
+        if (Any(is_long & stale)) {
+          log_s = Select(stale, SurvivalAt(earlier, prior), log_s);
+          stale = Vi{};
+        }
+        const Vf log_s_now = LogSurvival(positive, safe, Log(safe), inverse, prior);
+        const Vf vanished = log_s + Log1mexp(log_s_now - log_s);
+        sum_ratio = Select(is_long, LogAddExp(log_ratio, vanished), sum_ratio);
+        log_s = Select(valid, log_s_now, log_s);
+        stale &= ~valid;
+      } else {
+        stale |= valid;
+      }
+      log_ratio = Select(valid, Select(hit, hit_ratio, miss_ratio) + sum_ratio, log_ratio);
       start = Select(valid, new_start, start);
       latest = Select(valid, times, latest);
-      log_s = Select(valid, log_s_now, log_s);
-      density = Select(valid, density_now, density);
-      log_ratio = Select(valid, new_ratio, log_ratio);
+      density.value = Select(valid, density_now.value, density.value);
+      density.root = Select(valid, density_now.root, density.root);
     }
   }
+  if (Any(stale)) log_s = Select(stale, SurvivalAt(latest - start, prior), log_s);
   for (int lane = 0; lane < count; ++lane) {
     a.out_start[begin + lane] = start[lane];
     a.out_latest[begin + lane] = latest[lane];
