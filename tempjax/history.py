@@ -87,6 +87,22 @@ class History:
         self._keypoints = keypoints
         self._ids = ids
 
+    @classmethod
+    def _of_padded(cls, padded: Observations, features: int, rows: int, steps: int, origin: int,
+                   keypoints=None, ids=None) -> "History":
+        """Trusted: a History adopting arrays already padded to the shape buckets, 64-byte aligned
+        and 0 wherever the mask is False (a store's blocks, read in place): no copy."""
+        self = cls.__new__(cls)
+        self._padded = padded
+        self._states = padded.states[:features, :steps]
+        self._offsets = padded.times[:rows, :steps]
+        self._mask = padded.mask[:rows, :steps]
+        self._origin = int(origin)
+        self._feature_map = None if padded.group is None else padded.group[:features]
+        self._keypoints = keypoints
+        self._ids = ids
+        return self
+
     # -- builders ---------------------------------------------------------------------------------
 
     @classmethod

@@ -54,20 +54,35 @@ def in_memory(model, history, strategy=None):
     return scores, selected
 
 
-@pytest.mark.parametrize("model, strategy", [
-    (tj.models.sliding_average(43200.0), "n_best:3"),
-    (tj.models.weighted_sum(2.0), "quantile:0.5"),
+@pytest.mark.parametrize("model, strategy, fit_features", [
+    (tj.models.sliding_average(43200.0), "n_best:3", None),  # one task of all blocks
+    (tj.models.weighted_sum(2.0), "quantile:0.5", 150),  # tasks of two blocks
+    (tj.models.sliding_average(43200.0), "n_best:3", 30),  # blocks cut between maps
 ])
-def test_scores_and_selections_equal_the_in_memory_path(tmp_path, client, model, strategy):
+def test_scores_and_selections_equal_the_in_memory_path(tmp_path, client, model, strategy,
+                                                        fit_features):
     history, route = make_route(tmp_path / "s.zarr")
     assert route.num_blocks > 2
     strategy = tj.strategies.parse(strategy)
     out = tj.distributed.fit_predict(route, model, TIMES, out=tmp_path / "scores.zarr",
-                                     client=client, strategy=strategy)
+                                     client=client, strategy=strategy, fit_features=fit_features)
     scores, selected = tj.distributed.read_scores(out)
     expected_scores, expected_selected = in_memory(model, history, strategy)
     np.testing.assert_array_equal(scores, expected_scores)
     np.testing.assert_array_equal(selected, expected_selected)
+
+
+def test_fremen_in_pieces_of_blocks_agrees_to_rounding(tmp_path, client):
+    # XLA compiles FreMEn's map-layout sums per shape: fits of other feature counts round a few
+    # of its float32 sums differently (as in memory, a fit of part of the maps does).
+    history, route = make_route(tmp_path / "s.zarr")
+    model, strategy = tj.models.fremen(order=2), tj.strategies.parse("n_best:3")
+    out = tj.distributed.fit_predict(route, model, TIMES, out=tmp_path / "scores.zarr",
+                                     client=client, strategy=strategy, fit_features=30)
+    scores, selected = tj.distributed.read_scores(out)
+    np.testing.assert_allclose(scores, in_memory(model, history)[0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(selected, np.asarray(strategy.select(
+        scores.T, history.feature_map, history.num_maps)).T)
 
 
 def test_a_worker_killed_mid_run_loses_and_duplicates_nothing(tmp_path, client):
@@ -78,7 +93,8 @@ def test_a_worker_killed_mid_run_loses_and_duplicates_nothing(tmp_path, client):
     finished = {}
 
     def score():
-        finished["out"] = tj.distributed.fit_predict(route, model, TIMES, out=out, client=client)
+        finished["out"] = tj.distributed.fit_predict(route, model, TIMES, out=out, client=client,
+                                                     fit_features=80)  # tasks of two blocks
 
     runner = threading.Thread(target=score)
     runner.start()
@@ -129,7 +145,7 @@ def test_saved_states_are_updated_with_the_next_traversal_only(tmp_path, client)
     import zarr
 
     saved = zarr.open_group(store=str(states), mode="r")
-    assert {saved[f"block-{b}"].attrs["steps"] for b in range(route.num_blocks)} == {7}
+    assert {entry.attrs["steps"] for _, entry in saved.groups()} == {7}
     with pytest.raises(ValueError, match="states of route 'route' with model 'sliding_average'"):
         tj.distributed.fit_predict(route, tj.models.sum(), TIMES, out=tmp_path / "c.zarr",
                                    client=client, states=states)

@@ -17,13 +17,15 @@ from __future__ import annotations
 import numpy as np
 
 from .. import _checks
-from ..history import KEYPOINT_FIELDS, History, checked_visit
+from .._aligned import aligned_zeros
+from .._time import bucket
+from ..history import KEYPOINT_FIELDS, History, Observations, checked_visit
 from . import layout as _layout
 
 FORMAT_VERSION = 1
 DEFAULT_BLOCK_FEATURES = 1 << 16
 DEFAULT_VISIT_CHUNK = 16
-_ROW_CHUNK = 1 << 14
+_ROW_CHUNK = 1 << 14  # at most, rows (maps) per chunk of offsets and mask
 
 
 class Route:
@@ -42,6 +44,7 @@ class Route:
         self._attrs = attrs
         self._layout = None
         self._slots = None
+        self._arrays = {}
 
     # -- creation -------------------------------------------------------------------------------
 
@@ -64,7 +67,8 @@ class Route:
         slots, block = len(packed.feature_index), packed.block_features
         steps = history.num_steps
         capacity = max(-(-steps // visit_chunk) * visit_chunk, visit_chunk)
-        row_chunk = block if not maps else _ROW_CHUNK
+        # About one block's maps per chunk: a block reads one or two chunks of offsets and mask.
+        row_chunk = block if not maps else max(1, min(_ROW_CHUNK, -(-rows // packed.num_blocks)))
 
         def array(key, shape, dtype, chunks):
             return group.create_array(key, shape=shape, dtype=dtype, chunks=chunks, fill_value=0)
@@ -163,6 +167,11 @@ class Route:
         """[S] the route's feature in every slot, -1 for padding slots."""
         return self._packed().feature_index
 
+    def slot_maps(self, runs: list[slice]) -> np.ndarray:
+        """[n] int32 the map of every slot of `runs` (slices of slots), in order (map layout)."""
+        feature_map = self._array("feature_map")
+        return np.concatenate([feature_map[run] for run in runs] or [np.zeros(0, np.int32)])
+
     def __repr__(self) -> str:
         maps = f", num_maps={self.num_maps}" if self.num_maps is not None else ""
         return (f"Route({self.name!r}, layout={self.layout!r}, num_features={self.num_features}, "
@@ -191,34 +200,99 @@ class Route:
     def read_block(self, block: int, steps=None) -> tuple[History, np.ndarray]:
         """(History of block `block`, in slot order with padding slots left out; [F_block] the
         route's index of each of its features)."""
-        block = self._block_index(block)
-        packed = self._packed()
-        slots = packed.slots(block)
-        rows = slice(int(packed.block_rows[block]), int(packed.block_rows[block + 1]))
-        index = packed.feature_index[slots]
-        return self._read(slots, rows, steps, keep_slot_order=True), index[index >= 0]
+        return self.read_blocks(block, block + 1, steps)
 
-    def _read(self, slots: slice, rows: slice, steps, keep_slot_order: bool = False):
+    def read_blocks(self, first: int, stop: int, steps=None) -> tuple[History, np.ndarray]:
+        """`read_block` of the blocks first .. stop - 1 together (their maps are consecutive):
+        one History, one read of all their chunks."""
+        first = self._block_index(first)
+        stop = _checks.count("stop", stop)
+        if not first < stop <= self.num_blocks:
+            raise ValueError(f"stop = {stop} is outside ({first}, {self.num_blocks}]")
+        packed = self._packed()
+        slots = slice(packed.slots(first).start, packed.slots(stop - 1).stop)
+        rows = slice(int(packed.block_rows[first]), int(packed.block_rows[stop]))
+        return self.read_slots(real_runs(packed.feature_index, slots), rows, steps)
+
+    def read_slots(self, runs: list[slice], rows: slice, steps=None
+                   ) -> tuple[History, np.ndarray]:
+        """(History of the slots of `runs` (slices of real slots, in order, whose maps are
+        exactly the rows `rows`; event layout: rows are the slots), [F] their features' route
+        indices). Every array is read by zarr straight into the History's padded, aligned
+        buffers, all chunks in flight at once (stored arrays are 0 where nothing was observed,
+        as a History keeps them): no copy after the chunks' decoding."""
         steps = _as_range("steps", steps, self.num_steps)
-        group = self._group
+        sizes = [run.stop - run.start for run in runs]
+        features, num_rows = sum(sizes), rows.stop - rows.start
+        num_steps = steps.stop - steps.start
+        maps = self.layout == "maps"
+        padded_features, padded_steps = bucket(features), bucket(num_steps)
+        padded_rows = bucket(num_rows) if maps else padded_features
+        states = aligned_zeros((padded_features, padded_steps), np.int8)
+        offsets = aligned_zeros((padded_rows, padded_steps), np.float32)
+        mask = aligned_zeros((padded_rows, padded_steps), np.bool_)
+        group = aligned_zeros((padded_features,), np.int32) if maps else None
+        reads = []
+        if num_steps:
+            reads += [("offsets", (rows, steps), offsets[:num_rows, :num_steps]),
+                      ("mask", (rows, steps), mask[:num_rows, :num_steps])]
+        at = np.cumsum([0] + sizes)
+        for run, start, stop in zip(runs, at[:-1], at[1:]):
+            if num_steps:
+                reads.append(("states", (run, steps), states[start:stop, :num_steps]))
+            if maps:
+                reads.append(("feature_map", (run,), group[start:stop]))
+        self._read_into(reads)
+        if maps:
+            group[:features] -= rows.start
+        keypoints, ids = self._array("keypoints"), self._array("ids")
+        if keypoints is not None:
+            keypoints = np.concatenate([keypoints[run] for run in runs] or
+                                       [np.zeros((0, len(KEYPOINT_FIELDS)))])
+        if ids is not None:
+            ids = np.array(sum((ids[run].tolist() for run in runs), []), dtype=str)
+        index = self.feature_index()
+        history = History._of_padded(Observations(states, offsets, mask, group), features,
+                                     num_rows, num_steps, self.origin, keypoints, ids)
+        return history, np.concatenate([index[run] for run in runs] or [index[:0]])
+
+    def _read_into(self, reads) -> None:
+        """Reads of (array key, selection of slices, numpy out) all at once: every chunk of
+        every array in flight together (one after the other, each read's chunk fetches and
+        thread hand-offs wait for the one before)."""
+        import asyncio
+
+        from zarr.core.buffer import default_buffer_prototype
+        from zarr.core.sync import sync
+
+        wrap = default_buffer_prototype().nd_buffer.from_numpy_array
+        arrays = [self._array(key).async_array for key, _, _ in reads]  # opened outside the loop
+
+        async def everything():
+            await asyncio.gather(*(array.get_orthogonal_selection(selection, out=wrap(out))
+                                   for array, (_, selection, out) in zip(arrays, reads)))
+
+        sync(everything())
+
+    def _read(self, slots: slice, rows: slice, steps):
+        steps = _as_range("steps", steps, self.num_steps)
         index = self.feature_index()[slots]
         maps = self.layout == "maps"
         if maps:
-            feature_map = group["feature_map"][slots]
+            feature_map = self._array("feature_map")[slots]
             chosen = (feature_map >= rows.start) & (feature_map < rows.stop) & (index >= 0)
         else:
             feature_map = None
             chosen = (np.arange(slots.start, slots.stop) >= rows.start) & (
                 np.arange(slots.start, slots.stop) < rows.stop)
         order = np.flatnonzero(chosen)
-        if not keep_slot_order:
-            order = order[np.argsort(index[order], kind="stable")]
-        states = group["states"][slots, steps][order]
-        offsets = group["offsets"][rows, steps]
-        mask = group["mask"][rows, steps]
-        keypoints = group["keypoints"][slots][order] if "keypoints" in group else None
-        ids = (np.array(group["ids"][slots][order].tolist(), dtype=str) if "ids" in group
-               else None)
+        order = order[np.argsort(index[order], kind="stable")]
+        states = self._array("states")[slots, steps][order]
+        offsets = self._array("offsets")[rows, steps]
+        mask = self._array("mask")[rows, steps]
+        keypoints, ids = self._array("keypoints"), self._array("ids")
+        keypoints = None if keypoints is None else keypoints[slots][order]
+        ids = None if ids is None else np.array(ids[slots][order].tolist(), dtype=str)
         return History(states, offsets, mask, self.origin,
                        None if not maps else (feature_map[order] - rows.start), keypoints, ids)
 
@@ -238,7 +312,7 @@ class Route:
         slot_states[self._slot_of_feature()] = np.where(feature_visited, states, 0)
         arrays = {"states": slot_states, "offsets": offsets, "mask": visited}
         for key, column in arrays.items():
-            array = group[key]
+            array = self._array(key)
             if array.shape[1] <= step:  # grow by whole visit chunks
                 chunk = int(self._attrs["visit_chunk"])
                 array.resize((array.shape[0], -(-(step + 1) // chunk) * chunk))
@@ -248,11 +322,17 @@ class Route:
 
     # -- helpers --------------------------------------------------------------------------------
 
+    def _array(self, key: str):
+        """The route's zarr array `key` (None where the route has none), opened once: each
+        opening reads its metadata."""
+        if key not in self._arrays:
+            self._arrays[key] = self._group[key] if key in self._group else None
+        return self._arrays[key]
+
     def _packed(self) -> _layout.Layout:
         if self._layout is None:
-            group = self._group
-            self._layout = _layout.Layout(group["feature_index"][:], group["block_rows"][:],
-                                          self.block_features)
+            self._layout = _layout.Layout(self._array("feature_index")[:],
+                                          self._array("block_rows")[:], self.block_features)
         return self._layout
 
     def _slot_of_feature(self) -> np.ndarray:
@@ -262,13 +342,20 @@ class Route:
 
     def _feature_map(self) -> np.ndarray:
         """[F] the map of every feature, in the route's feature order."""
-        return self._group["feature_map"][:][self._slot_of_feature()]
+        return self._array("feature_map")[:][self._slot_of_feature()]
 
     def _block_index(self, block) -> int:
         block = _checks.count("block", block)
         if block >= self.num_blocks:
             raise ValueError(f"block = {block} is outside [0, {self.num_blocks})")
         return block
+
+
+def real_runs(feature_index: np.ndarray, slots: slice) -> list[slice]:
+    """The runs of consecutive real (not padding) slots within `slots`."""
+    real = np.concatenate([[False], feature_index[slots] >= 0, [False]])
+    edges = np.flatnonzero(real[1:] != real[:-1]) + slots.start
+    return [slice(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
 def _as_range(name: str, value, size: int) -> slice:
