@@ -111,6 +111,30 @@ def test_room_prefix_matches_the_plain_loop(data):
         np.testing.assert_allclose(result.predictions[name], expected, atol=1e-6, err_msg=name)
 
 
+def test_each_model_at_its_own_step(series):
+    training, later = series
+    models = {"sliding": tj.models.sliding_average(3600.0), "histogram": tj.models.time_histogram(
+        86400.0, 3600.0)}
+    steps = {"sliding": 3600.0, "histogram": 86400.0}
+    result = tj.evaluation.predictive(models, training, later, observations=later, step=steps)
+    for name, model in models.items():
+        alone = tj.evaluation.predictive({name: model}, training, later, observations=later,
+                                         step=steps[name])
+        np.testing.assert_array_equal(result.predictions[name], alone.predictions[name])
+    assert not np.array_equal(result.predictions["sliding"], tj.evaluation.predictive(
+        {"sliding": models["sliding"]}, training, later, observations=later,
+        step=86400.0).predictions["sliding"])
+    with pytest.raises(ValueError, match="no seconds for model 'histogram'"):
+        tj.evaluation.predictive(models, training, later, observations=later,
+                                 step={"sliding": 3600.0})
+    with pytest.raises(ValueError, match="step names 'nope'"):
+        tj.evaluation.predictive(models, training, later, observations=later,
+                                 step={**steps, "nope": 1.0})
+    with pytest.raises(ValueError, match=r"step\['sliding'\]"):
+        tj.evaluation.predictive(models, training, later, observations=later,
+                                 step={**steps, "sliding": -1.0})
+
+
 def test_scores_that_are_not_probabilities_get_no_brier(series):
     training, later = series
     row = tj.evaluation.predictive([tj.models.sum()], training, later).rows[0]

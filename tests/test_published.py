@@ -80,6 +80,19 @@ def test_room_scores_the_original_perpetua_on_the_same_targets(data, reference):
         -np.mean(np.where(truth, np.log(clipped), np.log1p(-clipped))), abs=1e-6)
 
 
+def test_room_steps_per_model(data):
+    folder = data / "perpetua_room"
+    models = {"fast": tj.models.sliding_average(60.0), "slow": tj.models.sliding_average(60.0)}
+    result = tj.evaluation.published.room(folder, models, test_duration=300.0,
+                                          steps={"slow": 100.0})
+    alone = tj.evaluation.published.room(folder, {"slow": models["slow"]}, step=100.0,
+                                         test_duration=300.0)
+    np.testing.assert_array_equal(result.predictions["slow"], alone.predictions["slow"])
+    assert not np.array_equal(result.predictions["fast"], result.predictions["slow"])
+    with pytest.raises(ValueError, match="steps names 'nope'"):
+        tj.evaluation.published.room(folder, models, test_duration=60.0, steps={"nope": 60.0})
+
+
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="weeks"):
         tj.evaluation.published.door(tmp_path, weeks=(5,))

@@ -66,7 +66,7 @@ class PredictiveComparison(NamedTuple):
 
 def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], training: History,
                targets: History, observations: History | None = None,
-               step: float | None = None) -> PredictiveComparison:
+               step: float | Mapping[str, float] | None = None) -> PredictiveComparison:
     """Fit every model on `training` and score its predictions of `targets`.
 
     targets: a History of the later outcomes (an outcome is state == +1) at their times and
@@ -74,7 +74,8 @@ def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], tr
     (e.g. noisy detections, where the targets are ground truth): the models are then also updated
     with it, `step` seconds at a time, and every target is predicted from the state holding the
     observations made before its step began (online filtering). Without it, every target is
-    predicted from the training fit alone.
+    predicted from the training fit alone. step: seconds, or {name: seconds} for every model (a
+    model that refits on all its observations at every update may need longer steps).
     models: {name: model}, or a sequence of models named by model.name.
     """
     named = _named(models)
@@ -88,9 +89,7 @@ def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], tr
                             f"{type(observations).__name__}")
         _checks.check_same("observations.num_features", observations.num_features,
                            "training.num_features", training.num_features)
-        if step is None:
-            raise ValueError("step (seconds) is needed with observations")
-        step = _checks.positive("step", step)
+        steps = _steps(step, named)
     elif step is not None:
         raise ValueError("step is used only with observations")
 
@@ -102,7 +101,7 @@ def predictive(models: Mapping[str, TemporalModel] | Sequence[TemporalModel], tr
         if observations is None:
             predicted = predict_at(model, state, targets)
         else:
-            predicted = _filtered(model, state, targets, observations, step)
+            predicted = _filtered(model, state, targets, observations, steps[name])
         predictions[name] = predicted
         rows.append(scores_of(name, predicted, outcomes, mask))
     return PredictiveComparison(rows, predictions)
@@ -180,6 +179,23 @@ def scores_of(name: str, predicted, outcomes, mask) -> PredictiveScores:
         brier_score(predicted, outcomes, mask) if probabilities else float("nan"),
         log_loss(predicted, outcomes, mask) if probabilities else float("nan"),
         roc_auc(predicted, outcomes, mask), int(mask.sum()), *decisions)
+
+
+def _steps(step, named: dict) -> dict:
+    """{name: positive seconds} of every model from `step` (seconds, or {name: seconds})."""
+    if step is None:
+        raise ValueError("step (seconds) is needed with observations")
+    if not isinstance(step, Mapping):
+        step = _checks.positive("step", step)
+        return {name: step for name in named}
+    unknown = [name for name in step if name not in named]
+    if unknown:
+        raise ValueError(f"step names {unknown[0]!r}, which is not among the models "
+                         f"({', '.join(map(str, named))})")
+    missing = [name for name in named if name not in step]
+    if missing:
+        raise ValueError(f"step gives no seconds for model {missing[0]!r}")
+    return {name: _checks.positive(f"step[{name!r}]", step[name]) for name in named}
 
 
 def _named(models) -> dict:

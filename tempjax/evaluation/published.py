@@ -26,7 +26,7 @@ from ..datasets.perpetua import read_presence_sequence
 from ..history import History
 from ..models import registry
 from ..models.base import TemporalModel
-from .comparison import PredictiveComparison, predictive, scores_of
+from .comparison import PredictiveComparison, _named, predictive, scores_of
 
 FREMEN_DOOR_MSE = (0.0839, 0.0755, 0.0715, 0.0684, 0.0685, 0.0687)  # orders 0..5, weeks 1-4
 ROOM_GRID = 10.0  # seconds between the ground-truth instants scored (the reference's grid)
@@ -65,10 +65,17 @@ def door(folder, models: Mapping[str, TemporalModel] | None = None, weeks=(1, 2,
 
 
 def room(folder, models: Mapping[str, TemporalModel] | None = None, reference=None,
-         step: float = ROOM_GRID, test_duration: float | None = None) -> PredictiveComparison:
+         step: float = ROOM_GRID, test_duration: float | None = None,
+         steps: Mapping[str, float] | None = None) -> PredictiveComparison:
     """Every model on the room's test sequence online (module notes); `reference`: the path of
     perpetua_reference.npz, whose original-Perpetua row is added; `test_duration`: seconds of the
-    test scored (default: all of it)."""
+    test scored (default: all of it); `steps`: {name: seconds} of the models updated at another
+    step than `step`.
+
+    Cost: a step is one update per model. Models that refit on all their observations at every
+    update (periodic, hypertime: no finite statistics) cost a fit of the whole history per step;
+    at the 10-s step, 1080 fits of up to ~22,000 observations per landmark each (seconds per fit on
+    a CPU), so a longer step for them (`steps`) bounds the run."""
     folder = Path(folder)
     training = read_presence_sequence(folder / "train_3h.npz")
     duration = float(np.max(training.truth.times[training.truth.mask])) + 0.5
@@ -82,8 +89,14 @@ def room(folder, models: Mapping[str, TemporalModel] | None = None, reference=No
         detections = detections.before(duration + test_duration)
     targets = History.from_events(np.where(grid & truth.mask, truth.times, 0.0), truth.states,
                                   mask=grid & truth.mask)
-    result = predictive(registered_models() if models is None else models, training.detections,
-                        targets, observations=detections, step=step)
+    models = _named(registered_models() if models is None else models)
+    steps = dict(steps or {})
+    unknown = sorted(set(steps) - set(models))
+    if unknown:
+        raise ValueError(f"steps names {unknown[0]!r}, which is not among the models "
+                         f"({', '.join(map(str, models))})")
+    result = predictive(models, training.detections, targets, observations=detections,
+                        step={name: steps.get(name, step) for name in models})
     if reference is None:
         return result
     original = _reference_predictions(reference, targets, duration)
