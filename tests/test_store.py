@@ -202,3 +202,32 @@ def test_cli_imports_and_exports_npz_and_bearnav_text(tmp_path, capsys):
     assert (tmp_path / "back.txt").read_text() == (tmp_path / "events.txt").read_text()
     assert cli(["store", "export", url, "--out", str(tmp_path / "back.txt")]) == 2
     assert "holds 2 routes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("layout", ["maps", "events"])
+def test_runs_of_blocks_read_as_one_history_with_keypoints_and_ids(tmp_path, layout):
+    base = random_map_history(11, num_features=300, num_maps=23, num_steps=6)
+    keypoints = np.random.default_rng(0).normal(size=(300, 6))
+    ids = [f"f{i}" for i in range(300)]
+    if layout == "maps":
+        history = tj.History.from_maps(base.visit_times, base.states, base.feature_map,
+                                       base.visit_mask, keypoints=keypoints, ids=ids)
+    else:
+        history = tj.History.from_events(base.times, base.states, base.mask,
+                                         keypoints=keypoints, ids=ids)
+    route = tj.store.open(tmp_path / "s.zarr", mode="w").create("r", history, block_features=40)
+    assert route.num_blocks > 4
+    part, features = route.read_blocks(1, 4, steps=slice(2, 5))
+    expected = [route.read_block(block, steps=slice(2, 5)) for block in (1, 2, 3)]
+    assert np.array_equal(features, np.concatenate([index for _, index in expected]))
+    assert np.array_equal(part.states, history.states[features, 2:5])
+    assert np.array_equal(part.mask, history.mask[features, 2:5])
+    assert np.array_equal(part.keypoints, keypoints[features])
+    assert part.ids.tolist() == [ids[i] for i in features]
+    if layout == "maps":
+        first = route.block_rows(1).start
+        assert np.array_equal(part.feature_map + first, history.feature_map[features])
+        rows = slice(first, route.block_rows(3).stop)
+        assert np.array_equal(part.visit_times, history.visit_times[rows, 2:5])
+    with pytest.raises(ValueError, match="stop = 1 is outside"):
+        route.read_blocks(1, 1)
