@@ -83,9 +83,9 @@ def test_online_steps_match_the_plain_loop_over_many_blocks(series):
     times = np.sort(rng.uniform(begin + 1.0, begin + 150 * step, (3, 400)), axis=1)
     observed = tj.History.from_events(times, rng.choice([-1, 1], (3, 400)),
                                       mask=rng.random((3, 400)) < 0.9)
-    models = {"sliding": tj.models.sliding_average(3 * 3600.0), "persistence": tj.models.persistence(),
-              "fremen": tj.models.fremen(order=2), "histogram": tj.models.time_histogram(86400.0,
-                                                                                         3600.0)}
+    models = {"sliding": tj.models.sliding_average(3 * 3600.0),
+              "persistence": tj.models.persistence(), "fremen": tj.models.fremen(order=2),
+              "histogram": tj.models.time_histogram(86400.0, 3600.0)}
     result = tj.evaluation.predictive(models, training, later, observations=observed, step=step)
     for name, model in models.items():
         np.testing.assert_allclose(result.predictions[name],
