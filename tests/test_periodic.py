@@ -118,3 +118,35 @@ def test_door_weeks_1_to_4(data):
     periods = fitted_periods(state)[0]
     harmonics = 604800 / periods
     np.testing.assert_allclose(harmonics, np.round(harmonics), atol=1e-3)
+
+
+def test_starting_spectrum_is_fremens():
+    """The start's candidate powers are FreMEn's |c_k|^2, over several blocks of times."""
+    import jax.numpy as jnp
+
+    from tempjax.history import Observations
+    from tempjax.models.fremen import stats_coefficients
+    from tempjax.models.periodic import _candidate_power
+
+    rng = np.random.default_rng(3)
+    features, width = 5, 300  # three blocks of the spectrum's loop, the last one partial
+    centred = np.sort(rng.uniform(-20 * DAY, 20 * DAY, (features, width)), axis=1)
+    valid = rng.random((features, width)) < 0.8
+    probability = 1 / (1 + np.exp(-2 * np.cos(2 * np.pi * centred / (rng.choice([12, 24, 168],
+                                                                                (features, 1))
+                                                                     * HOUR))))
+    hits = valid & (rng.random((features, width)) < probability)
+    centred = np.where(valid, centred, 0.0).astype(np.float32)
+    x, weight = hits.astype(np.float32), valid.astype(np.float32)
+    n = weight.sum(axis=1, keepdims=True)
+    deviation = (x - (x * weight).sum(axis=1, keepdims=True) / n) * weight / n
+    power = np.asarray(_candidate_power(jnp.asarray(centred), jnp.asarray(deviation), 604800))
+    kernel = tj.models.fremen(order=0).kernel
+    stats = kernel.update(kernel.init(features),
+                          Observations(jnp.asarray(hits, jnp.int8), jnp.asarray(centred),
+                                       jnp.asarray(valid), None))
+    expected = np.sum(np.asarray(stats_coefficients(stats)) ** 2, axis=1)
+    assert power.shape == expected.shape == (features, 84)
+    np.testing.assert_allclose(power, expected, rtol=1e-3, atol=1e-6 * expected.max())
+    np.testing.assert_array_equal(np.argsort(-power, axis=1, kind="stable")[:, :4],
+                                  np.argsort(-expected, axis=1, kind="stable")[:, :4])

@@ -47,7 +47,6 @@ from .._phase import PeriodTable, period_table, reduced_angle, unit_phasor
 from .._time import bucket
 from ..history import History, Observations
 from .base import Kernel, ModelState, TemporalModel, make_model
-from .fremen import stats_coefficients as fremen_coefficients
 from .fremen import default_periods, fremen
 from .registry import ModelSpec, Option, flag, integer, number, register
 
@@ -59,6 +58,9 @@ _BLOCK_FEATURES = 512  # features fitted together (per-feature frequencies)
 # Shared frequencies: the widest buffer whose starting spectrum comes from the groups' Gram
 # matrices ([F, C, C]) rather than per-feature phasors, and the groups per step of that loop.
 _GRAM_CAPACITY = 16
+# Times per step of the starting spectrum's loop: its phasors [features, candidates, times] take
+# 44 MB for a block of 512 features and FreMEn's 84 candidates.
+_SPECTRUM_TIMES = 128
 _GROUP_BATCH = 8
 
 
@@ -154,10 +156,8 @@ def _kernel(settings: _Settings) -> Kernel:
             zeros, zeros, jnp.zeros((num_features, 2, settings.order), jnp.float32),
             jnp.zeros((num_features, settings.order), jnp.float32))
 
-    spectrum = fremen(order=0, max_period=settings.max_period).kernel
-
     def update(stats: PeriodicStats, obs: Observations) -> PeriodicStats:
-        return _fit(*_merge(stats, obs), settings, spectrum)
+        return _fit(*_merge(stats, obs), settings)
 
     return Kernel(init, update, _predict)
 
@@ -250,36 +250,43 @@ def _project(weights, phasors):
     return jnp.einsum("fn,fkn->fk", weights, phasors, precision=_EXACT)
 
 
-def _fit(times, hits, count, settings: _Settings, spectrum: Kernel) -> PeriodicStats:
-    """The fit of every feature from the buffer (a deterministic function of it); `spectrum` is the
-    kernel of a FreMEn model, whose statistics give the starting periods."""
+def _fit(times, hits, count, settings: _Settings) -> PeriodicStats:
+    """The fit of every feature from the buffer (a deterministic function of it)."""
     if settings.shared:
         fitted = _fit_features(times, hits, count, _groups_of_identical_times(times, count),
-                               settings, spectrum)
+                               settings)
     else:
-        fitted = _per_block(lambda *block: _fit_features(*block, None, settings, spectrum),
-                            (times, hits, count))
+        fitted = _per_block(lambda *block: _fit_features(*block, None, settings),
+                            (times, hits, count), functools.partial(_unfitted, settings.order))
     return PeriodicStats(times, hits, count, *fitted)
 
 
-def _per_block(function, arrays):
+def _per_block(function, arrays, empty):
     """`function` on blocks of features, one after the other, skipping blocks with no observation
     (padding): independent fits need not share an optimisation loop, and small blocks stay in cache.
+    empty(features) is the result for a block of padding, given rather than found by tracing
+    `function` once more (a second trace of the whole fit).
     """
     features = len(arrays[-1])
     block = max(1, min(_BLOCK_FEATURES, features // 8))  # features is a power of two or 65536 k
 
     def one(block_arrays):
-        empty = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(function, *block_arrays))
         return jax.lax.cond(jnp.any(block_arrays[-1] > 0), lambda a: function(*a),
-                            lambda a: empty, block_arrays)
+                            lambda a: empty(block), block_arrays)
 
     split = [a.reshape((features // block, block) + a.shape[1:]) for a in arrays]
     result = jax.lax.map(one, split)
     return jax.tree_util.tree_map(lambda a: a.reshape((features,) + a.shape[2:]), result)
 
 
-def _fit_features(times, hits, count, groups, settings: _Settings, spectrum: Kernel):
+def _unfitted(order: int, features: int):
+    """The (centre, intercept, coefficients, frequencies) of features never observed: zeros."""
+    zeros = jnp.zeros(features, jnp.float32)
+    return (zeros, zeros, jnp.zeros((features, 2, order), jnp.float32),
+            jnp.zeros((features, order), jnp.float32))
+
+
+def _fit_features(times, hits, count, groups, settings: _Settings):
     """(centre, intercept, coefficients, frequencies) of a set of features; `groups` [F] labels the
     features that share frequencies (None: none do)."""
     capacity = times.shape[1]
@@ -295,8 +302,7 @@ def _fit_features(times, hits, count, groups, settings: _Settings, spectrum: Ker
     x = hits.astype(jnp.float32)
     weight = valid.astype(jnp.float32)
 
-    intercept, coefficients, start, grid = _fremen_start(centred, hits, valid, groups, settings,
-                                                         spectrum)
+    intercept, coefficients, start, grid = _fremen_start(centred, hits, valid, groups, settings)
     theta_grid = grid * half_span[:, None]
     params = {"intercept": intercept, "coefficients": coefficients,
               "theta": start * half_span[:, None]}
@@ -359,7 +365,7 @@ def _adam(objective_and_gradients, params, features: int, settings: _Settings):
     return jax.lax.while_loop(keep_going, adam_step, carry)[1]
 
 
-def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kernel: Kernel):
+def _fremen_start(centred, hits, valid, groups, settings: _Settings):
     """Starting intercept [F], coefficients [F, 2, K], frequencies [F, K] (rad/s) and the FreMEn
     candidates they were refined from [F, K].
 
@@ -378,9 +384,8 @@ def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kern
     if groups is not None and hits.shape[1] <= _GRAM_CAPACITY:
         index = _group_strongest(centred, deviation, groups, settings)
     else:
-        observations = Observations(hits.astype(jnp.int8), centred, valid, None)
-        stats = fremen_kernel.update(fremen_kernel.init(features), observations)
-        power = jnp.sum(fremen_coefficients(stats) ** 2, axis=1)  # [F, candidates], longest first
+        # [F, candidates], longest first
+        power = _candidate_power(centred, deviation, settings.max_period)
         if groups is not None:
             power = jax.ops.segment_sum(power, groups, num_segments=features)[groups]
         # top_k puts the lower index (the longer period) first among equal powers, as FreMEn does.
@@ -403,6 +408,35 @@ def _fremen_start(centred, hits, valid, groups, settings: _Settings, fremen_kern
     matched = jnp.sum(x * weight, axis=1)
     intercept = jnp.log((matched + 0.5) / (jnp.sum(weight, axis=1) - matched + 0.5))
     return intercept, coefficients, jnp.take_along_axis(nearby, pick, axis=1), candidates
+
+
+def _candidate_power(centred, deviation, max_period: int):
+    """|c_k|^2 [F, candidates] of FreMEn's candidate periods max_period // k (longest first),
+    c_k = sum_t d_t e^{j w_k t} with the deviations d [F, C] = (x - p0) / n: FreMEn's spectrum,
+    its phases reduced exactly modulo each period (tempjax._phase). The phasors [F, candidates,
+    block] of `_SPECTRUM_TIMES` times at a time feed two matrix products: one fusion and two
+    products to compile, where FreMEn's update (four sums kept apart) costs several times as many.
+    """
+    features, capacity = centred.shape
+    table = period_table(default_periods(max_period))
+    column = PeriodTable(*(np.asarray(field)[:, None] for field in table))
+    block = min(capacity, _SPECTRUM_TIMES)
+    blocks = -(-capacity // block)
+    padding = blocks * block - capacity  # zero deviations: the padding adds nothing
+    centred = jnp.pad(centred, ((0, 0), (0, padding))).reshape(features, blocks, block)
+    deviation = jnp.pad(deviation, ((0, 0), (0, padding))).reshape(features, blocks, block)
+
+    def add(i, sums):
+        cos, sin = unit_phasor(reduced_angle(centred[:, i, None, :], column))
+        weights = deviation[:, i]
+        return sums[0] + _project(weights, cos), sums[1] + _project(weights, sin)
+
+    zero = jnp.zeros((features, len(table.whole)), jnp.float32)
+    if blocks == 1:
+        real, imaginary = add(0, (zero, zero))
+    else:
+        real, imaginary = jax.lax.fori_loop(0, blocks, add, (zero, zero))
+    return real ** 2 + imaginary ** 2
 
 
 def _group_strongest(centred, deviation, groups, settings: _Settings):
