@@ -6,9 +6,11 @@
 // first valid observation: the pure-JAX kernel's recursion, branches and float32 storage, with
 // fewer transcendental functions per step, which changes results by float32 roundings: one
 // logarithm and one division for log S, computed only at steps where an interval is long (a
-// short one needs none; log S at the latest observation is caught up later), Simpson's sum in
-// linear space relative to e^(-lambda_l t), folded into the logaddexp with one exponential and
-// one logarithm, the density's exponential shared with the next step's Simpson middle.
+// short one needs none; log S at the latest observation is caught up later), the vanishing
+// probability in linear space relative to a log-space factor (Simpson's sum relative to
+// e^(-lambda_l t), or 1 - S(t_n) / S(t_{n-1})), folded into the logaddexp with one exponential
+// and one logarithm, the density's exponential shared with the next step's Simpson middle and
+// skipped where it cannot change the density (lambda_u t > 36).
 //
 // Features step together in blocks of one vector register (GCC vector extensions: 16 lanes with
 // AVX-512, 8 with AVX, 4 with SSE), with vectorisable log / exp of their own (libm's are scalar
@@ -149,11 +151,6 @@ constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
   return p * x + 1.0f;
 }
 
-// e^x - 1 to a float32 rounding relative to itself: the polynomial for |x| <= 1/2, e^x - 1 beyond.
-[[gnu::always_inline]] inline Vf Expm1(Vf x) {
-  return Select(Abs(x) <= 0.5f, Expm1OverX(x) * x, Exp(x) - 1.0f);
-}
-
 // 1 - e^-y for y >= 0 given e^-y (`exp_minus_y`), as -Expm1(-y) (its polynomial only where a
 // lane needs it).
 [[gnu::always_inline]] inline Vf OneMinusExpMinus(Vf y, Vf exp_minus_y) {
@@ -162,15 +159,17 @@ constexpr float kNan = std::numeric_limits<float>::quiet_NaN();
   return Any(small) ? Select(small, Expm1OverX(-y) * y, result) : result;
 }
 
-// log(1 - e^x) for x <= 0 (_special.log1mexp).
-[[gnu::always_inline]] inline Vf Log1mexp(Vf x) { return Log(-Expm1(Min(x, Splat(0.0f)))); }
-
-// jnp.logaddexp; log1p(e^-|a - b|) as log(1 + e^-|a - b|), which is within a float32 rounding
-// of 1 absolutely.
-[[gnu::always_inline]] inline Vf LogAddExp(Vf a, Vf b) {
-  const Vf delta = a - b;
-  return Select(delta != delta, a + b,
-                Max(a, b) + LogNormal(1.0f + ExpNonPositive(-Abs(delta))));
+// logaddexp(r, k + log g) for g >= 0 (a probability in linear space, relative to e^k): for
+// q = r - k >= 0 r + log(1 + g e^-q), below k + log(e^q + g), one exponential and one logarithm
+// of a number in (0, 2.3] (0 only with g = 0). g = 0 leaves r as it is; r = -inf gives
+// k + log g, r = +inf +inf, and NaN in r, k or g gives NaN (through e^-|q|).
+[[gnu::always_inline]] inline Vf LogAddScaled(Vf r, Vf k, Vf g) {
+  const Vf q = r - k;
+  const Vf e = ExpNonPositive(-Abs(q));
+  const Vi above = q >= 0.0f;
+  const Vf inner = Select(above, g * e + 1.0f, e + g);
+  const Vf sum = Select(above, r, k) + LogPositive(inner);
+  return Select(g == 0.0f, r, Select(inner != inner, inner, sum));
 }
 
 // E1(x) = (n / d) e^c, given log x and u = 1 / max(x, 1): (n, d, c) of _special.log_e1's
@@ -180,22 +179,36 @@ struct E1Parts {
   Vf n, d, c;
 };
 
-[[gnu::always_inline]] inline E1Parts E1(Vf x, Vf log_x, Vf u) {
+// The series, for x <= 1.
+[[gnu::always_inline]] inline Vf E1Series(Vf x, Vf log_x) {
   // The series' terms beyond x^10 / (10 10!) are below 3e-9 for x <= 1.
   static constexpr float kEin[] = {1.0f, -1.0f / 4.0f, 1.0f / 18.0f, -1.0f / 96.0f,
                                    1.0f / 600.0f, -1.0f / 4320.0f, 1.0f / 35280.0f,
                                    -1.0f / 322560.0f, 1.0f / 3265920.0f, -1.0f / 36288000.0f};
-  const Vi small = x <= 1.0f;
   const Vf below = Min(x, Splat(1.0f));
   Vf ein = Splat(kEin[9]);
   for (int k = 8; k >= 0; --k) ein = ein * below + kEin[k];
-  const Vf series = -0.5772156649015329f - Min(log_x, Splat(0.0f)) + below * ein;
+  return -0.5772156649015329f - Min(log_x, Splat(0.0f)) + below * ein;
+}
+
+// The rational form, for x > 1.
+[[gnu::always_inline]] inline E1Parts E1Rational(Vf x, Vf log_x, Vf u) {
   const Vf numerator = (((0.2677737343f * u + 8.6347608925f) * u + 18.0590169730f) * u +
                         8.5733287401f) * u + 1.0f;
   const Vf denominator = (((3.9584969228f * u + 21.0996530827f) * u + 25.6329561486f) * u +
                           9.5733223454f) * u + 1.0f;
-  return {Select(small, series, numerator), Select(small, Splat(1.0f), denominator),
-          Select(small, Splat(0.0f), -x - log_x)};
+  return {numerator, denominator, -x - log_x};
+}
+
+// Each form computed only where a lane needs it.
+[[gnu::always_inline]] inline E1Parts E1(Vf x, Vf log_x, Vf u) {
+  const Vi small = x <= 1.0f;
+  if (!Any(small)) return E1Rational(x, log_x, u);
+  const Vf series = E1Series(x, log_x);
+  if (!Any(~small)) return {series, Splat(1.0f), Splat(0.0f)};
+  const E1Parts rational = E1Rational(x, log_x, u);
+  return {Select(small, series, rational.n), Select(small, Splat(1.0f), rational.d),
+          Select(small, Splat(0.0f), rational.c)};
 }
 
 // The prior's constants of a block of features; spread = lambda_u - lambda_l, inverse_l and
@@ -237,6 +250,10 @@ struct Density {
 
 [[gnu::always_inline]] inline Density DensityAt(Vf elapsed, Vf inverse, const Prior& prior) {
   const Vf y = prior.spread * elapsed;
+  // Beyond y = 36 (the usual case: observations over many times 1 / lambda_u) 1 - e^-y is 1
+  // in float32, and so is 1 - e^-y' for the products of roots (y' > y): the roots are 0.
+  const Vi far = y > 36.0f;
+  if (!Any(~far)) return {inverse, Splat(0.0f)};
   const Vf root = ExpNonPositive(-0.5f * y);
   return {OneMinusExpMinus(y, root * root) * inverse, root};
 }
@@ -328,7 +345,9 @@ void Block(const Arrays& a, int64_t begin, int count) {
       const Vi is_short = valid & (gap > 0.0f) & (gap < kShort * earlier) &
                           (gap * prior.lambda_l < kShort);
       const Vi is_long = valid & ~is_short;
-      Vf sum_ratio = log_ratio;  // logaddexp(r, vanished)
+      // vanished = k + log g: Simpson's sum relative to e^(-lambda_l later) (short), or
+      // 1 - S(later) / S(earlier) relative to S(earlier) (long); 0 (g = 0) where not valid.
+      Vf k = Splat(0.0f), g = Splat(0.0f);
       if (Any(is_short)) {
         // (gap / 6) (f(earlier) + 4 f(middle) + f(later)) = g e^k, k = -lambda_l later - log_norm:
         // the scaled densities times e^(lambda_l (later - t)), at most e^0.2 on a short
@@ -339,18 +358,9 @@ void Block(const Arrays& a, int64_t begin, int count) {
         const Vf half = ExpSmall(0.5f * prior.lambda_l * short_gap);
         const Vf density_middle =
             OneMinusExpMinus(prior.spread * middle, density.root * density_now.root) / middle;
-        const Vf g = short_gap * (1.0f / 6.0f) *
-                     (half * (half * density.value + 4.0f * density_middle) + density_now.value);
-        const Vf k = -(prior.lambda_l * safe + prior.log_norm);
-        // logaddexp(r, log g + k) = r + log(1 + g e^-q) for q = r - k >= 0, k + log(e^q + g)
-        // below: one exponential and one logarithm (of a number in (0, 1.3]; q = -inf gives
-        // log g + k, q = +inf gives +inf, NaN stays NaN).
-        const Vf q = log_ratio - k;
-        const Vf e = ExpNonPositive(-Abs(q));
-        const Vi above = q >= 0.0f;
-        const Vf sum =
-            Select(above, log_ratio, k) + LogPositive(Select(above, g * e + 1.0f, e + g));
-        sum_ratio = Select(is_short, Select(q != q, q, sum), sum_ratio);
+        g = short_gap * (1.0f / 6.0f) *
+            (half * (half * density.value + 4.0f * density_middle) + density_now.value);
+        k = Select(is_short, -(prior.lambda_l * safe + prior.log_norm), k);
       }
       if (Any(is_long)) {
         // log S at both ends: a step with only short intervals leaves log S stale (it needs
@@ -360,13 +370,15 @@ void Block(const Arrays& a, int64_t begin, int count) {
           stale = Vi{};
         }
         const Vf log_s_now = LogSurvival(positive, safe, Log(safe), inverse, prior);
-        const Vf vanished = log_s + Log1mexp(log_s_now - log_s);
-        sum_ratio = Select(is_long, LogAddExp(log_ratio, vanished), sum_ratio);
+        const Vf x = Min(log_s_now - log_s, Splat(0.0f));  // NaN stays NaN
+        g = Select(is_long, OneMinusExpMinus(-x, ExpNonPositive(x)), g);
+        k = Select(is_long, log_s, k);
         log_s = Select(valid, log_s_now, log_s);
         stale &= ~valid;
       } else {
         stale |= valid;
       }
+      const Vf sum_ratio = LogAddScaled(log_ratio, k, g);
       log_ratio = Select(valid, Select(hit, hit_ratio, miss_ratio) + sum_ratio, log_ratio);
       start = Select(valid, new_start, start);
       latest = Select(valid, times, latest);

@@ -281,12 +281,15 @@ def _check_time_order(state: ModelState, history: History) -> None:
     """Valid times must not decrease along the steps, nor go before the state's latest / t0."""
     obs = history.observations()
     rows = "visit_times" if obs.group is not None else "times"
-    if np.all(obs.mask[:, 1:] <= obs.mask[:, :-1]):
-        # Every row's valid steps come first (the usual case): neighbours are enough.
+    every = bool(obs.mask.all())  # the usual case, checked in one pass
+    if every or np.all(obs.mask[:, 1:] <= obs.mask[:, :-1]):
+        # Every row's valid steps come first: neighbours are enough.
         before = obs.times[:, :-1]
     else:
         before = np.maximum.accumulate(np.where(obs.mask, obs.times, -np.inf), axis=1)[:, :-1]
-    bad = obs.mask[:, 1:] & (obs.times[:, 1:] < before)
+    bad = obs.times[:, 1:] < before
+    if not every:
+        bad &= obs.mask[:, 1:]
     if bad.any():
         row, column = (int(i) for i in np.argwhere(bad)[0])
         value = float(to_absolute(obs.times[row, column + 1], history.origin))
