@@ -11,14 +11,18 @@ Per size and model (FreMEn order 2, sliding average tau = 12 h):
   every worker; its scores are checked against the in-memory ones.
 - `append`: `route.append` of one traversal to a route of 1e6 features (median of >= 3), with
   visit chunks of 16 and of VISIT_CHUNK.
+- `saved states`: on a route of 1e6 features and one worker, the sliding average's
+  `fit_predict(..., states=)` fitting all visits and saving the states, then after each appended
+  traversal the call that updates the saved states with it only (after a warm-up of each).
 
 Throughput: features x visits per second of wall time. Per core: the in-memory path's over the
 cores its process kept busy (CPU seconds / wall seconds), the Dask path's over its worker
 processes; `cpu_ratio_to_in_memory` compares features x visits per CPU second of the workers
 with those of the in-memory process (what the load of other processes changes least).
 Notes give the peak RSS (VmHWM) of this process, of the client + scheduler process and of every
-worker, the states' bytes, and the split of one task's work between reading its blocks (zarr
-I/O), fitting + predicting, and writing its scores, next to the cluster's own overhead (wall x
+worker (while scoring, after the warm-up; and with the warm-up's compilation), the states'
+bytes, and the split of one task's work between reading its blocks (zarr I/O), fitting +
+predicting, and writing its scores, next to the cluster's own overhead (wall x
 workers - task compute) and the pickled size of a task's arguments.
 
 Run: python -m benchmarks scale --sizes 1e7 --repeats 1
@@ -62,6 +66,7 @@ def run(sizes, repeats) -> list[Row]:
             rows += _size(features, repeats, folder / f"{features}")
         for chunk in sorted({16, VISIT_CHUNK}):
             rows.append(_append(folder / f"append-{chunk}.zarr", APPEND_FEATURES, repeats, chunk))
+        rows += _saved_states(folder / "update", APPEND_FEATURES, repeats)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
     return rows
@@ -127,7 +132,8 @@ def _size(features: int, repeats: int, folder: Path) -> list[Row]:
 def _dask_in_a_process(url, name, query, workers, repeats, out, expected) -> dict:
     """`_dask` in a fresh Python process (client and scheduler), its results as a dict."""
     arguments = json.dumps([url, name, query, workers, repeats, str(out), str(expected)])
-    code = f"import json, sys; from benchmarks.bench_scale import _dask; _dask(*json.loads({arguments!r}))"
+    code = ("import json; from benchmarks.bench_scale import _dask; "
+            f"_dask(*json.loads({arguments!r}))")
     root = Path(__file__).resolve().parents[1]
     done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
                           text=True, check=False)
@@ -147,6 +153,8 @@ def _dask(url, name, query, workers, repeats, out, expected) -> None:
             distributed.Client(cluster) as client:
         imported = client.run(_imported_rss)
         tj.distributed.fit_predict(route, model, query, out=out, client=client)  # compiles
+        compiling = client.run(_peak_rss)
+        client.run(_reset_peak)
         seconds, compute, worker_cpu, tasks = [], [], [], 0
         for _ in range(repeats):
             used = client.run(time.process_time)
@@ -165,6 +173,7 @@ def _dask(url, name, query, workers, repeats, out, expected) -> None:
     print(json.dumps({"seconds": seconds, "task_compute_s": compute, "worker_cpu_s": worker_cpu,
                       "tasks": tasks, "identical": identical,
                       "worker_peak_rss": sorted(peaks.values()),
+                      "worker_peak_rss_with_compilation": sorted(compiling.values()),
                       "worker_rss_after_import": sorted(imported.values()),
                       "client_scheduler_peak_rss": _peak_rss()}))
 
@@ -229,11 +238,62 @@ def _append(url, features: int, repeats: int, visit_chunk: int) -> Row:
                {"visit_chunk": visit_chunk})
 
 
+def _saved_states(folder: Path, features: int, repeats: int) -> list[Row]:
+    """Seconds of fit_predict fitting and saving states, and of it updating them with one
+    appended traversal."""
+    import distributed
+
+    history, arrays = make_history(features)
+    url = folder / "fleet.zarr"
+    tj.store.open(url, mode="w").create("route", history, block_features=BLOCK,
+                                        visit_chunk=VISIT_CHUNK, compress=COMPRESS)
+    del history
+    model = MODELS["sliding_average(tau=43200)"]()
+    rng = np.random.default_rng(2)
+    query = float(arrays[0].max() + 86400 * 30)
+    num_maps = len(arrays[0])
+
+    def score(states):
+        route = tj.store.open(url)["route"]
+        start = time.perf_counter()
+        tj.distributed.fit_predict(route, model, query, out=folder / "scores.zarr",
+                                   client=client, states=folder / states)
+        return time.perf_counter() - start
+
+    def append(step):
+        times = EPOCH + 60 * 86400 + step * 3600 + rng.integers(0, 600, num_maps)
+        states = rng.integers(-1, 2, features).astype(np.int8)
+        tj.store.open(url, mode="r+")["route"].append(times, states)
+
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        score("warm.zarr")
+        fits = [score("timed.zarr")]
+        append(0)
+        score("warm.zarr")
+        updates = []
+        for step in range(max(repeats, 3)):
+            updates.append(score("timed.zarr"))
+            append(step + 1)
+    notes = {"workers": 1, "visit_chunk": VISIT_CHUNK}
+    return [Row("scale", "saved states: fit and save (sliding average)", features, STEPS, 0.0,
+                median(fits), None, fits, [], notes),
+            Row("scale", "saved states: update with one traversal (sliding average)", features,
+                1, 0.0, median(updates), None, updates, [], notes)]
+
+
 def _imported_rss() -> int:
     """Resident bytes of a worker once tempjax and jax are imported, before any task."""
     import tempjax  # noqa: F401
 
     return _status("VmRSS")
+
+
+def _reset_peak() -> None:
+    """Start this process's VmHWM again from its present RSS (Linux: clear_refs 5)."""
+    with open(f"/proc/{os.getpid()}/clear_refs", "w") as refs:
+        refs.write("5")
 
 
 def _peak_rss() -> int:
