@@ -103,8 +103,8 @@ class _Settings(NamedTuple):
     regularization: float
 
 
-# Components per class: each one is a step of the compiled density and a [F, S, N, D] slice of
-# the EM's temporaries, so the program and its memory grow with them; EM steps: an int32 loop.
+# Components per class: each one is a [F, S, N, D] slice of the EM's and predict's temporaries,
+# so their memory grows with them; EM steps: an int32 loop.
 MAX_COMPONENTS = 64
 _MAX_ITERATIONS = 2**31 - 1
 
@@ -183,16 +183,21 @@ def _kernel(settings: _Settings) -> Kernel:
         valid = jnp.arange(times.shape[1])[None, :] < count[:, None]
         membership = jnp.stack([valid & hits, valid & ~hits], axis=1).astype(jnp.float32)
 
-        def fitted_at(index):
+        def fitted_at(index, start):
             points = _hypertime(times[:, :, None], table, index[:, None, :])
-            angle = reduced_angle(times, take(table, index[:, 0:1]))
-            fitted = fit_mixtures(points, membership, angle, settings.components,
-                                  settings.iterations, settings.regularization)
+            fitted = _em(points, membership, start, settings.iterations, settings.regularization)
             return HypertimeStats(times, hits, count, index, *fitted)
 
+        def start_at(first):
+            """The EM's start (see _start) by the angle on the periods `first` [F]: the first
+            period stays at every step of the expansion, and so does the start (one sort)."""
+            angle = reduced_angle(times, take(table, first[:, None]))
+            return _start(membership, angle, settings.components)
+
         if not settings.select:
-            return fitted_at(jnp.broadcast_to(jnp.arange(settings.selected, dtype=jnp.int32),
-                                              (times.shape[0], settings.selected)))
+            index = jnp.broadcast_to(jnp.arange(settings.selected, dtype=jnp.int32),
+                                     (times.shape[0], settings.selected))
+            return fitted_at(index, start_at(index[:, 0]))
         # The authors' expansion: each period is the strongest of the spectrum of what the
         # hypertime model with the periods before it gets wrong (the first: FreMEn's spectrum).
         x = hits.astype(jnp.float32)
@@ -215,19 +220,22 @@ def _kernel(settings: _Settings) -> Kernel:
             # period among them (the first), as FreMEn.
             tie = power >= jnp.max(power, axis=1, keepdims=True) - rounding
             chosen.append(jnp.argmax(tie, axis=1).astype(jnp.int32))
-            fitted = fitted_at(jnp.stack(chosen, axis=1))
+            start = start_at(chosen[0]) if len(chosen) == 1 else start
+            fitted = fitted_at(jnp.stack(chosen, axis=1), start)
             estimate = predict(fitted, times, own_times=True)
         return fitted
 
     def predict(stats: HypertimeStats, offsets: jax.Array, own_times: bool = False):
-        """[F, Q] at offsets [Q], or at each feature's own offsets [F, Q] with own_times."""
+        """[F, Q] at offsets [Q], or at each feature's own offsets [F, Q] with own_times (the
+        classes and components at once: a [F, 2, C, Q, D] temporary)."""
         offsets = offsets if own_times else offsets[None, :]
         points = _hypertime(offsets[..., None], table, stats.index[:, None, :])  # [F, Q, D]
-        density = [_log_density(points, stats.log_weights[:, s], stats.means[:, s],
-                                stats.whitening[:, s], stats.log_scale[:, s]) for s in (0, 1)]
+        joint = _log_joint(points, stats.log_weights, stats.means, stats.whitening,
+                           stats.log_scale)                                  # [F, S, C, Q]
+        density = jax.nn.logsumexp(joint, axis=2)                            # [F, S, Q]
         positives, negatives = stats.class_count[:, 0:1], stats.class_count[:, 1:2]
-        logit = (jnp.log(jnp.maximum(positives, _TINY)) + density[0]
-                 - jnp.log(jnp.maximum(negatives, _TINY)) - density[1])
+        logit = (jnp.log(jnp.maximum(positives, _TINY)) + density[:, 0]
+                 - jnp.log(jnp.maximum(negatives, _TINY)) - density[:, 1])
         probability = jax.nn.sigmoid(logit)
         probability = jnp.where(negatives > 0, probability, 1.0)
         probability = jnp.where(positives > 0, probability, 0.0)
@@ -280,15 +288,33 @@ def fit_mixtures(points, membership, angle, components: int, iterations: int,
     circle). Returns class_count [F, S], log_weights [F, S, C], means [F, S, C, D], whitening
     [F, S, C, D, D] and log_scale [F, S, C] (see HypertimeStats).
     """
+    return _em(points, membership, _start(membership, angle, components), iterations,
+               regularization)
+
+
+def _start(membership, angle, components: int):
+    """[F, S, C] the observations whose points start the means: the class's observations at
+    ranks (j + 1/2) n / C by angle."""
+    counts = jnp.sum(membership, axis=2)
+    key = jnp.where(membership > 0, angle[:, None, :], jnp.inf)             # [F, S, N]
+    order = jnp.argsort(key, axis=2, stable=True)
+    rank = jnp.floor((jnp.arange(components) + 0.5)[None, None, :] * counts[..., None]
+                     / components).astype(jnp.int32)
+    rank = jnp.clip(rank, 0, jnp.maximum(counts.astype(jnp.int32) - 1, 0)[..., None])
+    return jnp.take_along_axis(order, rank, axis=2)
+
+
+def _em(points, membership, start, iterations: int, regularization: float):
+    """fit_mixtures from the start's observations `start` [F, S, C]."""
     dimensions = points.shape[-1]
     counts = jnp.sum(membership, axis=2)                                    # [F, S]
-    means = _start_means(points, membership, angle, counts, components)
+    means = points[jnp.arange(points.shape[0])[:, None, None], start]       # [F, S, C, D]
     weight = membership / jnp.maximum(counts, _TINY)[..., None]
     mean = jnp.einsum("fsn,fnd->fsd", weight, points, precision=_EXACT)
     spread = points[:, None] - mean[:, :, None]                             # [F, S, N, D]
     covariance = jnp.einsum("fsn,fsnd,fsne->fsde", weight, spread, spread, precision=_EXACT)
     covariance = jnp.broadcast_to(covariance[:, :, None], means.shape + (dimensions,))
-    log_weights = jnp.full(means.shape[:-1], -math.log(components), jnp.float32)
+    log_weights = jnp.full(means.shape[:-1], -math.log(start.shape[2]), jnp.float32)
     parameters = (log_weights,) + _factors(covariance, regularization) + (means,)
 
     def step(_, parameters):
@@ -308,46 +334,41 @@ def fit_mixtures(points, membership, angle, components: int, iterations: int,
     return counts, log_weights, means, whitening, log_scale
 
 
-def _start_means(points, membership, angle, counts, components: int):
-    """[F, S, C, D]: the class's points at ranks (j + 1/2) n / C by angle."""
-    key = jnp.where(membership > 0, angle[:, None, :], jnp.inf)             # [F, S, N]
-    order = jnp.argsort(key, axis=2, stable=True)
-    rank = jnp.floor((jnp.arange(components) + 0.5)[None, None, :] * counts[..., None]
-                     / components).astype(jnp.int32)
-    rank = jnp.clip(rank, 0, jnp.maximum(counts.astype(jnp.int32) - 1, 0)[..., None])
-    chosen = jnp.take_along_axis(order, rank, axis=2)                        # [F, S, C]
-    return jnp.take_along_axis(points[:, None], chosen[..., None], axis=2)
-
-
 def _factors(covariance, regularization: float):
     """(whitening, log_scale) of regularised covariances [..., D, D].
 
     The Cholesky factor L and its inverse are unrolled over the (static, small) dimensions, so
     every step is elementwise across the batch of matrices: XLA's batched factorisation and
-    triangular solve of 4 x 4 matrices are about six times slower on the CPU.
+    triangular solve of 4 x 4 matrices are about six times slower on the CPU. Reciprocal square
+    roots and products rather than divisions: XLA compiles them in about half the time.
     """
     dimensions = covariance.shape[-1]
     factor = [[None] * dimensions for _ in range(dimensions)]
+    reciprocal = [None] * dimensions                                        # 1 / L_ii
     for i in range(dimensions):
         for j in range(i + 1):
             value = covariance[..., i, j] + (regularization if i == j else 0.0)
             for k in range(j):
                 value = value - factor[i][k] * factor[j][k]
-            factor[i][j] = jnp.sqrt(value) if i == j else value / factor[j][j]
+            if i == j:
+                reciprocal[i] = jax.lax.rsqrt(value)
+                factor[i][i] = value * reciprocal[i]
+            else:
+                factor[i][j] = value * reciprocal[j]
     inverse = [[None] * dimensions for _ in range(dimensions)]
-    zero = jnp.zeros_like(covariance[..., 0, 0])
+    zero = jnp.zeros_like(reciprocal[0])
     for i in range(dimensions):
-        inverse[i][i] = 1.0 / factor[i][i]
+        inverse[i][i] = reciprocal[i]
         for j in range(i):
-            value = zero
-            for k in range(j, i):
+            value = factor[i][j] * inverse[j][j]
+            for k in range(j + 1, i):
                 value = value + factor[i][k] * inverse[k][j]
-            inverse[i][j] = -value * inverse[i][i]
+            inverse[i][j] = -value * reciprocal[i]
     whitening = jnp.stack([jnp.stack([inverse[i][j] if j <= i else zero
                                       for j in range(dimensions)], axis=-1)
                            for i in range(dimensions)], axis=-2)
-    log_det = sum(jnp.log(factor[i][i]) for i in range(dimensions))
-    return whitening, -log_det - dimensions * _HALF_LOG_TAU
+    log_scale = sum(jnp.log(reciprocal[i]) for i in range(dimensions))     # -log det L
+    return whitening, log_scale - dimensions * _HALF_LOG_TAU
 
 
 def _log_joint(points, log_weights, means, whitening, log_scale):
@@ -356,18 +377,6 @@ def _log_joint(points, log_weights, means, whitening, log_scale):
     centre = jnp.einsum("fscde,fsce->fscd", whitening, means, precision=_EXACT)
     distance = jnp.sum((projected - centre[..., None, :]) ** 2, axis=-1)
     return (log_weights + log_scale)[..., None] - 0.5 * distance
-
-
-def _log_density(points, log_weights, means, whitening, log_scale):
-    """log of one class's mixture density at points [F, Q, D] -> [F, Q] (components looped: no
-    [F, C, Q, D] temporary)."""
-    terms = []
-    for c in range(log_weights.shape[1]):
-        projected = jnp.einsum("fde,fqe->fqd", whitening[:, c], points, precision=_EXACT)
-        centre = jnp.einsum("fde,fe->fd", whitening[:, c], means[:, c], precision=_EXACT)
-        distance = jnp.sum((projected - centre[:, None, :]) ** 2, axis=-1)
-        terms.append((log_weights[:, c] + log_scale[:, c])[:, None] - 0.5 * distance)
-    return jax.nn.logsumexp(jnp.stack(terms), axis=0)
 
 
 def _periods_option(text: str):
