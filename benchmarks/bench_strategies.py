@@ -12,7 +12,8 @@ features); n = 100 (half a map), p = 0.5. Per size:
   selection keeps; `lax.sort 3 keys`: one sort by (map, -score, index), the textbook way.
 - numpy: the same per-map selection vectorised: `np.lexsort` by (map, -score) (stable: ties by the
   index), the rank inside the map, `rank < n`; the quantile from the ascending order statistic
-  x_ceil(p (s - 1)) of each map; Monte-Carlo with the kernel's exponential noise on the host.
+  x_ceil(p (s - 1)) of each map; Monte-Carlo with the kernel's exponential noise (drawn on the
+  host beforehand, not timed).
 
 Results are checked against numpy's. Candidates of a size run interleaved (same background load);
 figures are medians.
@@ -64,17 +65,39 @@ def numpy_monte_carlo(scores, groups, n, exponential, eps=tj.strategies.DEFAULT_
     return numpy_n_best((scores - lowest[groups] + np.float32(eps)) / exponential, groups, n)
 
 
+MIX_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _mix64(z):
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
 def kernel_exponential(key, features: int) -> np.ndarray:
-    """The Exp(1) noise E the Monte-Carlo kernel that runs here (C++ on a CPU where built, else
-    pure JAX) draws from `key` for a row of `features`, as 1 / its keys of unit weights (scores 0
-    with eps 1: weight 1, scale 1), for numpy's Monte-Carlo."""
+    """The Exp(1) noise E = -log(u) that the Monte-Carlo kernel running here (C++ on a CPU where
+    built, else pure JAX) draws from `key` for a row of `features`, for numpy's Monte-Carlo: the
+    C++ kernels' uniforms as kernels.cc documents them (SplitMix64 seeded by the key's words,
+    element c is (2k + 1) / 2**24 for k the top 23 bits of output c + 1), else 1 / the pure-JAX
+    keys of unit weights (scores 0 with eps 1: weight 1, scale 1)."""
     S = tj.strategies
+    if tj._native.on_host():
+        words = np.asarray(jax.random.key_data(key)).astype(np.uint64).reshape(-1)
+        seed = np.uint64(0)
+        with np.errstate(over="ignore"):
+            for i in range(0, len(words), 2):
+                chunk = (words[i] << np.uint64(32) | words[i + 1] if i + 1 < len(words)
+                         else words[i])
+                seed = _mix64((seed ^ chunk) + MIX_GAMMA)
+            bits = _mix64(seed + (np.arange(features, dtype=np.uint64) + np.uint64(1)) * MIX_GAMMA)
+        uniform = ((bits >> np.uint64(40)) | np.uint64(1)).astype(np.float64) * 2.0 ** -24
+        return (-np.log(uniform)).astype(np.float32)
 
-    def unit_keys(kernels, scores):
-        segments = S._segments(kernels, scores.shape, None, 1)
-        return kernels.perturbed(scores, key, segments, 1.0)
+    def unit_keys(scores):
+        segments = S._segments(S._JAX_KERNELS, scores.shape, None, 1)
+        return S._perturbed_jax(scores, key, segments, 1.0)
 
-    keys = jax.jit(lambda s: S._dispatch(unit_keys, s))(jnp.zeros((1, features), jnp.float32))
+    keys = jax.jit(unit_keys)(jnp.zeros((1, features), jnp.float32))
     return (1.0 / np.asarray(keys, np.float64)).astype(np.float32)
 
 

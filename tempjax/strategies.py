@@ -143,11 +143,11 @@ class _Kernels(NamedTuple):
     """The passes of a selection that have a C++ kernel on the CPU, all of one kind.
 
     sizes(ids [N] int32, count) -> (features of every segment [count] int32, whether the ids
-    never decrease); perturbed(scores [R, F], key, segments, eps) -> Monte-Carlo keys [R F]
-    float32; keep(values [R F], segments, want [R, G], ties) -> [R F] bool."""
+    never decrease); monte_carlo(scores [R, F], key, segments, eps, want [R, G]) -> the draw
+    [R F] bool; keep(values [R F], segments, want [R, G], ties) -> [R F] bool."""
 
     sizes: Callable
-    perturbed: Callable
+    monte_carlo: Callable
     keep: Callable
 
 
@@ -213,22 +213,22 @@ def _quantile_count_with(kernels: _Kernels, scores, p, groups, num_groups):
 def _monte_carlo_with(kernels: _Kernels, scores, n, key, groups, num_groups, eps):
     segments = _segments(kernels, scores.shape, groups, num_groups)
     want = jnp.minimum(n[:, None], segments.sizes)
-    return kernels.keep(kernels.perturbed(scores, key, segments, eps), segments, want,
-                        False).reshape(scores.shape)
+    return kernels.monte_carlo(scores, key, segments, eps, want).reshape(scores.shape)
 
 
 def _any_with(kernels: _Kernels, code, parameter, key, scores, groups, num_groups, eps):
     segments = _segments(kernels, scores.shape, groups, num_groups)
     is_quantile, is_monte_carlo = code == KINDS.index("quantile"), code == KINDS.index(
         "monte_carlo")
-    values = lax.cond(is_monte_carlo, lambda: kernels.perturbed(scores, key, segments, eps),
-                      lambda: scores.reshape(-1).astype(jnp.float32))
     count = jnp.clip(jnp.round(parameter), 0, _LARGEST_COUNT).astype(jnp.int32)
     want = jnp.where(code == KINDS.index("all"), segments.sizes,
                      jnp.where(is_quantile, _quantile_want(scores, parameter[None], segments),
                                jnp.minimum(count, segments.sizes)))
     ties = (code == KINDS.index("all")) | is_quantile
-    return kernels.keep(values, segments, want, ties).reshape(scores.shape)
+    keep = lax.cond(is_monte_carlo, lambda: kernels.monte_carlo(scores, key, segments, eps, want),
+                    lambda: kernels.keep(scores.reshape(-1).astype(jnp.float32), segments, want,
+                                         ties))
+    return keep.reshape(scores.shape)
 
 
 def _quantile_want(scores, p, segments: _Segments):
@@ -284,15 +284,22 @@ def _perturbed_jax(scores, key, segments: _Segments, eps: float):
         uniform[:, :segments.width].reshape(-1))
 
 
-def _perturbed_cpp(scores, key, segments: _Segments, eps: float):
-    """`_perturbed_jax`'s keys (the same weights and scales) by the C++ kernel, whose noise is
-    its own: E = -log(u) with u from a counter-based generator (SplitMix64) seeded by the key's
-    data (`jax.random.key_data`) at the feature's place in its row of `_noise_width`, and its
-    own logarithm. XLA:CPU draws `jax.random`'s bits far below memory speed."""
+def _monte_carlo_jax(scores, key, segments: _Segments, eps: float, want) -> jax.Array:
+    """[R F] bool: the `want` [R, G] best Monte-Carlo keys (`_perturbed_jax`) of every map."""
+    return _keep_jax(_perturbed_jax(scores, key, segments, eps), segments, want, False)
+
+
+def _monte_carlo_cpp(scores, key, segments: _Segments, eps: float, want) -> jax.Array:
+    """`_monte_carlo_jax` by one C++ kernel that makes `_perturbed_jax`'s keys (the same weights
+    and scales) one map at a time, in cache, and selects among them as `_keep_cpp` does, never
+    storing them; its noise is its own: E = -log(u) with u from a counter-based generator
+    (SplitMix64) seeded by the key's data (`jax.random.key_data`) at the feature's place in its
+    row of `_noise_width`, and its own logarithm. XLA:CPU draws `jax.random`'s bits far below
+    memory speed. Maps that keep all or none of their features draw no noise."""
     width = scores.shape[1]
-    return _native.monte_carlo_keys(scores.reshape(-1), segments.ids, segments.sizes.reshape(-1),
-                                    segments.listed, _key_data(key), width, _noise_width(scores),
-                                    eps)
+    return _native.monte_carlo_keep(scores.reshape(-1), segments.ids, want.reshape(-1),
+                                    segments.sizes.reshape(-1), segments.listed, _key_data(key),
+                                    width, _noise_width(scores), eps)
 
 
 def _key_data(key) -> jax.Array:
@@ -635,8 +642,8 @@ def _compared(keys, threshold, low, segments: _Segments):
 
 
 # The two kinds of kernels (`_dispatch` picks one per call).
-_JAX_KERNELS = _Kernels(_sizes_jax, _perturbed_jax, _keep_jax)
-_CPP_KERNELS = _Kernels(_native.segment_sizes, _perturbed_cpp, _keep_cpp)
+_JAX_KERNELS = _Kernels(_sizes_jax, _monte_carlo_jax, _keep_jax)
+_CPP_KERNELS = _Kernels(_native.segment_sizes, _monte_carlo_cpp, _keep_cpp)
 
 
 # -- validation ---------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The C++ CPU kernels: built into the package at install time and loaded without a compiler, in
-the variant this CPU runs; equal to the pure-JAX kernels they replace (the Monte-Carlo keys: of
+the variant this CPU runs; equal to the pure-JAX kernels they replace (the Monte-Carlo draw: of
 their own documented noise); and tempjax works without them."""
 import importlib
 import importlib.util
@@ -317,12 +317,14 @@ def test_segment_sizes_equal_the_xla_sizes(listed, count):
 @pytest.mark.parametrize("key", [jax.random.key(3), jax.random.PRNGKey(5),
                                  jax.random.fold_in(jax.random.key(2**31 + 5), 11)],
                          ids=["key", "raw key", "folded key"])
-def test_monte_carlo_keys_are_the_weights_over_their_exponential_noise(listed, key):
-    """key = (score - lowest + eps) x scale / -log(u), for u the documented uniforms of the C++
-    kernels: with rows narrower than the noise's (its bucketed width), empty maps, maps without a
-    finite score, scores spanning the float32 range, and tiny weights."""
+def test_monte_carlo_draw_is_the_best_weights_over_their_exponential_noise(listed, key):
+    """Every map draws its n largest (score - lowest + eps) x scale / -log(u), for u the
+    documented uniforms of the C++ kernels (keys recomputed in float64, float32's subnormals as
+    0, ties by the lower index), wherever float32 can tell the n-th key from the next: with rows
+    narrower than the noise's (its bucketed width), empty maps, maps without a finite score,
+    scores spanning the float32 range, and tiny weights."""
     rng = np.random.default_rng(int(listed))
-    width, num_groups, eps = 5000, 30, np.float32(1e-6)
+    width, num_groups, eps, n = 5000, 30, np.float32(1e-6), 7
     groups = rng.integers(0, num_groups, width)
     groups = np.sort(groups) if listed else groups
     groups[groups == 4] = 5  # an empty map
@@ -334,33 +336,42 @@ def test_monte_carlo_keys_are_the_weights_over_their_exponential_noise(listed, k
     scores = jnp.asarray(values)
     segments = strategies._segments(strategies._CPP_KERNELS, scores.shape,
                                     jnp.asarray(groups.astype(np.int32)), num_groups)
-    keys = np.asarray(strategies._perturbed_cpp(scores, key, segments, float(eps)))
-    keys = keys.reshape(values.shape)
+    want = jnp.minimum(n, segments.sizes)
+    keep = np.asarray(strategies._monte_carlo_cpp(scores, key, segments, float(eps), want))
+    keep = keep.reshape(values.shape)
     noise_width = strategies._noise_width(scores)
     data = key if key.dtype == jnp.uint32 else jax.random.key_data(key)
     uniform = cpp_uniforms(jax.random.wrap_key_data(data), 3 * noise_width, 3 * noise_width)
+    tiny = np.finfo(np.float32).tiny
+    ambiguous = 0
     for row in range(3):
         exponential = -np.log(uniform[row * noise_width:row * noise_width + width])
         for group in range(num_groups):
-            members = groups == group
+            members = np.flatnonzero(groups == group)
             value = values[row, members]
             finite = np.isfinite(value)
-            if not finite.any():
-                assert (keys[row, members][value == -np.inf] == 0).all()
+            if len(members) <= n:
+                assert keep[row, members].all()
                 continue
-            lowest = value[finite].min()
-            with np.errstate(over="ignore"):  # weights beyond float32's range are +inf
+            lowest = value[finite].min() if finite.any() else np.float32(0.0)
+            with np.errstate(over="ignore", invalid="ignore"):  # weights beyond float32: +inf
                 weight = np.where(finite, (value - lowest) + eps,
                                   np.where(value == np.inf, np.inf, 0.0))
-                largest = np.float32((value[finite].max() - lowest) + eps)
+                largest = np.float32((value[finite].max() - lowest) + eps) if finite.any() else (
+                    np.float32(np.nan))
             exponent = largest.view(np.uint32) >> 23
             scale = np.float64(2.0) ** (127 - int(np.clip(exponent & 0xFF, 1, 253)))
-            expected = weight.astype(np.float64) * scale / exponential[members]
-            got = keys[row, members]
-            normal = np.abs(expected) > np.finfo(np.float32).tiny * 2  # not in float32's subnormals
-            np.testing.assert_allclose(got[normal], expected[normal], rtol=2e-6,
-                                       err_msg=f"row {row}, map {group}")
-            assert (got[~normal] < np.finfo(np.float32).tiny * 2).all()
+            keys = weight.astype(np.float64) * scale / exponential[members]
+            keys = np.where(keys < tiny, 0.0, keys)  # float32's subnormals count as 0
+            order = np.lexsort((np.arange(len(members)), -keys))
+            last, following = keys[order[n - 1]], keys[order[n]]
+            if last != following and (last - following <= 1e-5 * last
+                                      or tiny / 2 <= following <= 2 * tiny):
+                ambiguous += 1
+                continue
+            np.testing.assert_array_equal(np.flatnonzero(keep[row, members]), np.sort(order[:n]),
+                                          err_msg=f"row {row}, map {group}")
+    assert ambiguous <= 3
 
 
 @needs_kernels
@@ -387,8 +398,9 @@ def test_one_call_chooses_its_kernels_once():
     groups = jnp.zeros(1000, jnp.int32)
     code = jax.jit(lambda s, g: strategies.monte_carlo(s, 5, jax.random.key(0), g, num_groups=10)
                    ).lower(scores, groups).compile().as_text()
-    for target in ("tempjax_segment_sizes", "tempjax_monte_carlo_keys", "tempjax_keep_f32"):
+    for target in ("tempjax_segment_sizes", "tempjax_monte_carlo_keep"):
         assert code.count(f'"{target}"') == 1, target
+    assert '"tempjax_keep_f32"' not in code  # the draw selects among its keys itself
     assert "threefry" not in code and " while(" not in code
 
 

@@ -1,7 +1,8 @@
 """C++ CPU kernels, called from compiled JAX code through the XLA FFI, for the passes XLA:CPU
 runs far below memory speed: the sliding average's per-map weighted sum (a gather fused into a
 reduction), the histogram vote (a scatter-add), the strategies' per-map selection and sizes, the
-Monte-Carlo keys (the exponential race), and the persistence filter's update (a scan).
+Monte-Carlo draw (the exponential race, its keys made and selected in cache), and the
+persistence filter's update (a scan).
 
 The kernels are compiled by the package build (setup.py) into extension modules of this package,
 one per instruction set: `_kernels` (the baseline: x86-64, or the plain build on other
@@ -13,7 +14,7 @@ registered as FFI targets for the CPU. Nothing is compiled at import or trace ti
 `available()` is False where `TEMPJAX_NATIVE=0` (quietly) or where the package was installed
 without them (no C++ compiler at install time: one RuntimeWarning says so); the callers then run
 their pure-JAX kernels, which compute the same results up to float32 rounding, slower on a CPU
-(the Monte-Carlo keys: the same distribution, from other random numbers). Other platforms (GPUs)
+(the Monte-Carlo draw: the same distribution, from other random numbers). Other platforms (GPUs)
 always run the pure-JAX kernels.
 
 Where the default device is the CPU, concrete (numpy) inputs need no XLA around a kernel:
@@ -41,7 +42,7 @@ from .._aligned import aligned_empty
 _BASELINE = "_kernels"
 _VARIANTS = {"x86-64-v4": "_kernels_v4", "x86-64-v3": "_kernels_v3"}
 _TARGETS = ("tempjax_weighted_by_group", "tempjax_vote", "tempjax_keep", "tempjax_keep_f32",
-            "tempjax_monte_carlo_keys", "tempjax_segment_sizes", "tempjax_persistence")
+            "tempjax_monte_carlo_keep", "tempjax_segment_sizes", "tempjax_persistence")
 _lock = threading.Lock()
 _loaded: bool | None = None
 _variant: str | None = None
@@ -144,22 +145,24 @@ def keep(keys: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
         jnp.asarray(listed, jnp.bool_), jnp.asarray(ties, jnp.bool_))
 
 
-def monte_carlo_keys(values: jax.Array, segment: jax.Array, sizes: jax.Array,
+def monte_carlo_keep(values: jax.Array, segment: jax.Array, want: jax.Array, sizes: jax.Array,
                      listed: jax.Array, key_data: jax.Array, width: int, noise_width: int,
                      eps: float) -> jax.Array:
-    """[N] float32 Monte-Carlo keys (the exponential race of
-    `tempjax.strategies._perturbed_jax`) for values [N] in rows of `width` whose noise is drawn
+    """[N] bool: the Monte-Carlo draw of `tempjax.strategies._monte_carlo_with`, `keep` of the
+    keys of the exponential race (those of `tempjax.strategies._perturbed_jax`) made in cache a
+    segment at a time and never stored, for values [N] in rows of `width` whose noise is drawn
     for rows of `noise_width`, with the noise of the random key whose data
-    (`jax.random.key_data`, any number of uint32 words) is `key_data`, and segment, sizes and
-    listed as for `keep`. The noise is the C++ kernels' own (SplitMix64 of the key and the
-    element's place; kernels.cc documents it): the same key gives the same keys here, not those
-    of the pure-JAX kernel."""
+    (`jax.random.key_data`, any number of uint32 words) is `key_data`, and segment, want, sizes
+    and listed as for `keep`. The noise is the C++ kernels' own (SplitMix64 of the key and the
+    element's place; kernels.cc documents it): the same key draws the same features here, not
+    those of the pure-JAX kernel."""
     _require()
-    result = jax.ShapeDtypeStruct(values.shape, jnp.float32)
-    return _ffi.ffi_call("tempjax_monte_carlo_keys", result, vmap_method="sequential")(
-        values.astype(jnp.float32), segment.astype(jnp.int32), sizes.astype(jnp.int32),
-        jnp.asarray(listed, jnp.bool_), key_data.reshape(-1).astype(jnp.uint32),
-        width=np.int64(width), noise_width=np.int64(noise_width), eps=np.float32(eps))
+    result = jax.ShapeDtypeStruct(values.shape, jnp.bool_)
+    return _ffi.ffi_call("tempjax_monte_carlo_keep", result, vmap_method="sequential")(
+        values.astype(jnp.float32), segment.astype(jnp.int32), want.astype(jnp.int32),
+        sizes.astype(jnp.int32), jnp.asarray(listed, jnp.bool_),
+        key_data.reshape(-1).astype(jnp.uint32), width=np.int64(width),
+        noise_width=np.int64(noise_width), eps=np.float32(eps))
 
 
 def segment_sizes(segment: jax.Array, count: int):

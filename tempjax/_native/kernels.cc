@@ -1,11 +1,11 @@
 // CPU kernels for the passes XLA:CPU runs far below memory speed: the per-map weighted sum of int8
 // states (sliding average), the histogram vote, the per-map selection of the strategies and their
-// Monte-Carlo keys (the exponential race, with tempjax's own counter-based generator and
-// logarithm). Called from compiled JAX code through the XLA FFI (the vote also from Python on
-// host arrays: `vote` of the extension module); each computes what its pure-JAX counterpart
-// computes (tempjax/models/sliding.py, tempjax/heading.py, tempjax/strategies.py), which serves
-// other platforms and installs built without a C++ compiler; the Monte-Carlo keys follow the
-// same distribution, from other random numbers.
+// Monte-Carlo draw (the exponential race, its keys made with tempjax's own counter-based
+// generator and logarithm and selected in cache). Called from compiled JAX code through the XLA
+// FFI (the vote also from Python on host arrays: `vote` of the extension module); each computes
+// what its pure-JAX counterpart computes (tempjax/models/sliding.py, tempjax/heading.py,
+// tempjax/strategies.py), which serves other platforms and installs built without a C++
+// compiler; the Monte-Carlo draw follows the same distribution, from other random numbers.
 //
 // Built by the package build (setup.py) into Python extension modules, one per instruction set
 // (x86-64-v4, x86-64-v3, baseline; one plain build elsewhere), each holding the FFI handlers as
@@ -799,107 +799,151 @@ inline float MonteCarloKey(float value, float lowest, float scale, float eps, fl
   return (weight * scale) / -Log(uniform);
 }
 
-// keys[i] = MonteCarloKey(values[i], lowest, scale, eps, uniform of noise element counter + i)
-// for i in [0, size), with (lowest, scale) = parameters(i) (a loop of its own, so that it
-// vectorises).
-template <typename Parameters>
-void MonteCarloRange(const float* __restrict values, int64_t size, float eps, uint64_t seed,
-                     uint64_t counter, const Parameters& parameters, float* __restrict keys) {
-  // The uniform of element counter + i, the generator's input advanced by an addition per
-  // element (not a 64-bit product, which AVX2 has no instruction for).
-  uint64_t state = seed + (counter + 1) * kGamma;
+// (smallest, largest) finite value of values[0..size) ((+inf, -inf) if none): 8 lanes at a time
+// with AVX2 (compilers leave the loop below scalar), then one at a time.
+std::pair<float, float> FiniteRange(const float* values, int64_t size) {
+  const float infinity = std::numeric_limits<float>::infinity();
+  float low = infinity, high = -infinity;
+  int64_t i = 0;
+#if defined(__AVX2__)
+  const __m256 plus = _mm256_set1_ps(infinity), minus = _mm256_set1_ps(-infinity);
+  const __m256 sign = _mm256_set1_ps(-0.0f);
+  __m256 lows = plus, highs = minus;
+  for (; i + 8 <= size; i += 8) {
+    const __m256 value = _mm256_loadu_ps(values + i);
+    const __m256 finite = _mm256_cmp_ps(_mm256_andnot_ps(sign, value), plus, _CMP_LT_OQ);
+    lows = _mm256_min_ps(lows, _mm256_blendv_ps(plus, value, finite));
+    highs = _mm256_max_ps(highs, _mm256_blendv_ps(minus, value, finite));
+  }
+  alignas(32) float lane_lows[8], lane_highs[8];
+  _mm256_store_ps(lane_lows, lows);
+  _mm256_store_ps(lane_highs, highs);
+  low = *std::min_element(lane_lows, lane_lows + 8);
+  high = *std::max_element(lane_highs, lane_highs + 8);
+#endif
+  for (; i < size; ++i)
+    if (std::fabs(values[i]) < infinity) {
+      low = std::min(low, values[i]);
+      high = std::max(high, values[i]);
+    }
+  return {low, high};
+}
+
+// uniforms[i] = the uniform of noise element noise + i for i in [0, size): the generator's input
+// advanced by an addition per element (not a 64-bit product, which AVX2 has no instruction
+// for), in a loop that vectorises.
+void ConsecutiveUniforms(uint64_t seed, uint64_t noise, int64_t size, float* __restrict uniforms) {
+  uint64_t state = seed + (noise + 1) * kGamma;
   for (int64_t i = 0; i < size; ++i) {
-    const auto [lowest, scale] = parameters(i);
-    keys[i] = MonteCarloKey(values[i], lowest, scale, eps, UniformOf(Mix64(state)));
+    uniforms[i] = UniformOf(Mix64(state));
     state += kGamma;
   }
 }
 
-// (smallest, largest) finite value of values[0..size) ((+inf, -inf) if none), in 16 lanes that
-// vectorise.
-std::pair<float, float> FiniteRange(const float* values, int64_t size) {
-  const float infinity = std::numeric_limits<float>::infinity();
-  constexpr int kLanes = 16;
-  float low[kLanes], high[kLanes];
-  std::fill(low, low + kLanes, infinity);
-  std::fill(high, high + kLanes, -infinity);
-  auto include = [&](int lane, float v) {
-    const bool finite = std::fabs(v) < infinity;
-    low[lane] = std::min(low[lane], finite ? v : infinity);
-    high[lane] = std::max(high[lane], finite ? v : -infinity);
-  };
-  int64_t i = 0;
-  for (; i + kLanes <= size; i += kLanes)
-    for (int lane = 0; lane < kLanes; ++lane) include(lane, values[i + lane]);
-  for (int lane = 0; i < size; ++i, ++lane) include(lane, values[i]);
-  return {*std::min_element(low, low + kLanes), *std::max_element(high, high + kLanes)};
+// keys[i] = KeyOf(MonteCarloKey(values[i], lowest, scale, eps, uniforms[i])) for i in [0, size),
+// in a loop of its own that vectorises (with the noise's, it would not). A Monte-Carlo key is
+// never negative nor NaN: its order key is its bits with the sign bit set, float32's subnormals
+// as 0 (as KeyOf, without its other cases).
+void MonteCarloOrderKeys(const float* __restrict values, const float* __restrict uniforms,
+                         int64_t size, float lowest, float scale, float eps,
+                         uint32_t* __restrict keys) {
+  for (int64_t i = 0; i < size; ++i) {
+    const uint32_t bits = BitCast<uint32_t>(MonteCarloKey(values[i], lowest, scale, eps,
+                                                          uniforms[i]));
+    keys[i] = (bits < 0x00800000u ? 0u : bits) | 0x80000000u;
+  }
 }
 
-// The Monte-Carlo keys of tempjax.strategies._perturbed_jax: values [N] float32 in segments
-// (segment [N] int32 in [0, S), sizes [S], listed [] as for Keep) and a random key's data [K]
-// uint32 (jax.random.key_data) -> keys [N] float32, MonteCarloKey() of every value with its
-// segment's lowest finite value and WeightScale() of its largest weight. Feature i is column
-// i % width of row i / width, and its noise is element row * noise_width + column of the key's
-// stream: the noise is drawn for rows of noise_width >= width, so that padding a row never
-// changes a feature's draw. A feature outside every segment (never kept) gets any key.
-ffi::Error MonteCarloKeys(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
-                          ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> sizes,
-                          ffi::Buffer<ffi::PRED> listed, ffi::Buffer<ffi::U32> key,
-                          int64_t width, int64_t noise_width, float eps,
-                          ffi::ResultBuffer<ffi::F32> keys) {
+// The Monte-Carlo draw of tempjax.strategies._monte_carlo_with: values [N] float32 in segments
+// (segment [N] int32 in [0, S), want and sizes [S], listed [] as for Keep) and a random key's
+// data [K] uint32 (jax.random.key_data) -> keep [N] bool, the want[s] largest MonteCarloKey()s
+// of every segment s (with its lowest finite value and the WeightScale() of its largest weight;
+// ties by the lower index, as Keep), the keys made in cache one segment at a time, never
+// stored. Feature i is column i % width of row i / width, and its noise is element
+// row * noise_width + column of the key's stream: the noise is drawn for rows of
+// noise_width >= width, so that padding a row never changes a feature's draw. A segment that
+// keeps all or none of its features draws no noise.
+ffi::Error MonteCarloKeep(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
+                          ffi::Buffer<ffi::S32> segment, ffi::Buffer<ffi::S32> want,
+                          ffi::Buffer<ffi::S32> sizes, ffi::Buffer<ffi::PRED> listed,
+                          ffi::Buffer<ffi::U32> key, int64_t width, int64_t noise_width,
+                          float eps, ffi::ResultBuffer<ffi::PRED> keep) {
   const int64_t count = values.element_count(), segments = sizes.element_count();
-  if (static_cast<int64_t>(segment.element_count()) != count || listed.element_count() != 1 ||
+  if (static_cast<int64_t>(segment.element_count()) != count ||
+      static_cast<int64_t>(want.element_count()) != segments || listed.element_count() != 1 ||
       key.element_count() == 0 || width < 1 || noise_width < width || count % width != 0)
-    return ffi::Error::InvalidArgument("monte_carlo_keys: values and segment [R * width], sizes "
-                                       "[S], listed [], key [K >= 1], noise_width >= width >= 1");
+    return ffi::Error::InvalidArgument(
+        "monte_carlo_keep: values and segment [R * width], want and sizes [S], listed [], key "
+        "[K >= 1], noise_width >= width >= 1");
   const float* value = values.typed_data();
   const int32_t* id = segment.typed_data();
-  float* out = keys->typed_data();
+  const int32_t* wanted = want.typed_data();
+  bool* kept = keep->typed_data();
   const uint64_t seed = KeySeed(key.typed_data(), static_cast<int64_t>(key.element_count()));
   // The noise element of feature i: its row's noise starts at row * noise_width.
-  auto counter = [&](int64_t i) {
-    return static_cast<uint64_t>(i + i / width * (noise_width - width));
+  const auto noise_of = [width, skip = noise_width - width](int64_t i) {
+    return static_cast<uint64_t>(i + i / width * skip);
   };
-  const float infinity = std::numeric_limits<float>::infinity();
-  if (!listed.typed_data()[0]) {
-    std::unique_ptr<float[]> lowest(new float[segments]), highest(new float[segments]);
-    std::unique_ptr<float[]> scale(new float[segments]);
-    std::fill(lowest.get(), lowest.get() + segments, infinity);
-    std::fill(highest.get(), highest.get() + segments, -infinity);
-    for (int64_t i = 0; i < count; ++i)
-      if (id[i] >= 0 && id[i] < segments && std::fabs(value[i]) < infinity) {
-        lowest[id[i]] = std::min(lowest[id[i]], value[i]);
-        highest[id[i]] = std::max(highest[id[i]], value[i]);
-      }
-    for (int64_t s = 0; s < segments; ++s) scale[s] = WeightScale((highest[s] - lowest[s]) + eps);
-    ParallelFor(pool, count, 1 << 14, [&](int64_t begin, int64_t end) {
-      // Row by row, where the noise counters are consecutive.
-      for (int64_t stop; begin < end; begin = stop) {
-        stop = std::min(end, (begin / width + 1) * width);
-        const auto parameters = [&, begin = begin](int64_t i) {
-          const int32_t s = std::clamp(id[begin + i], 0, static_cast<int32_t>(segments) - 1);
-          return std::pair{lowest[s], scale[s]};
-        };
-        MonteCarloRange(value + begin, stop - begin, eps, seed, counter(begin), parameters,
-                        out + begin);
+  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
+  if (!starts)
+    return ffi::Error::InvalidArgument(
+        "monte_carlo_keep: the sizes add up to more than the values");
+  std::fill(kept, kept + count, false);
+  if (listed.typed_data()[0]) {
+    ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+      std::vector<float> uniforms;  // a segment's noise
+      std::vector<uint32_t> keys;  // its keys
+      for (int64_t s = begin; s < end; ++s) {
+        const int64_t first = starts[s], size = starts[s + 1] - first;
+        if (wanted[s] >= size) {
+          std::fill(kept + first, kept + first + size, true);
+          continue;
+        }
+        if (wanted[s] <= 0) continue;
+        const auto [lowest, highest] = FiniteRange(value + first, size);
+        uniforms.resize(size);
+        keys.resize(size);
+        // A listed segment lies within one row (its ids are row * groups + group): its noise
+        // elements are consecutive.
+        ConsecutiveUniforms(seed, noise_of(first), size, uniforms.data());
+        MonteCarloOrderKeys(value + first, uniforms.data(), size, lowest,
+                            WeightScale((highest - lowest) + eps), eps, keys.data());
+        KeepLargest<false>(keys.data(), nullptr, size, wanted[s], false, kept + first);
       }
     });
     return ffi::Error::Success();
   }
-  const auto starts = SegmentStarts(sizes.typed_data(), segments, count);
-  if (!starts)
-    return ffi::Error::InvalidArgument(
-        "monte_carlo_keys: the sizes add up to more than the values");
-  std::fill(out + starts[segments], out + count, 0.0f);
+  // Segments in no order: gathered first by a stable counting sort (as Keep does).
+  std::unique_ptr<int64_t[]> order(new int64_t[count]);
+  std::unique_ptr<float[]> sorted_values(new float[count]);
+  std::unique_ptr<int64_t[]> next(new int64_t[segments]);
+  std::copy(starts.get(), starts.get() + segments, next.get());
+  for (int64_t i = 0; i < count; ++i) {
+    const int32_t s = id[i];
+    if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
+    const int64_t at = next[s]++;
+    order[at] = i;
+    sorted_values[at] = value[i];
+  }
   ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
+    std::vector<float> uniforms;
+    std::vector<uint32_t> keys;
     for (int64_t s = begin; s < end; ++s) {
       const int64_t first = starts[s], size = starts[s + 1] - first;
-      const auto [lowest, highest] = FiniteRange(value + first, size);
-      const auto parameters = [lowest = lowest, scale = WeightScale((highest - lowest) + eps)](
-                                  int64_t) { return std::pair{lowest, scale}; };
-      // A listed segment lies within one row (its ids are row * groups + group).
-      MonteCarloRange(value + first, size, eps, seed, counter(first), parameters,
-                      out + first);
+      const int64_t* index = order.get() + first;
+      if (wanted[s] >= size) {
+        for (int64_t i = 0; i < size; ++i) kept[index[i]] = true;
+        continue;
+      }
+      if (wanted[s] <= 0) continue;
+      const auto [lowest, highest] = FiniteRange(sorted_values.get() + first, size);
+      uniforms.resize(size);
+      keys.resize(size);
+      for (int64_t i = 0; i < size; ++i)
+        uniforms[i] = UniformOf(Mix64(seed + (noise_of(index[i]) + 1) * kGamma));
+      MonteCarloOrderKeys(sorted_values.get() + first, uniforms.data(), size, lowest,
+                          WeightScale((highest - lowest) + eps), eps, keys.data());
+      KeepLargest<true>(keys.data(), index, size, wanted[s], false, kept);
     }
   });
   return ffi::Error::Success();
@@ -939,10 +983,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_segment_sizes, SegmentSizes,
                                   .Ret<ffi::Buffer<ffi::S32>>()
                                   .Ret<ffi::Buffer<ffi::PRED>>());
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_monte_carlo_keys, MonteCarloKeys,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_monte_carlo_keep, MonteCarloKeep,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::PRED>>()
@@ -950,7 +995,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_monte_carlo_keys, MonteCarloKeys,
                                   .Attr<int64_t>("width")
                                   .Attr<int64_t>("noise_width")
                                   .Attr<float>("eps")
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Ret<ffi::Buffer<ffi::PRED>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(tempjax_vote, Vote,
                               ffi::Ffi::Bind()
@@ -1128,8 +1173,8 @@ PyMODINIT_FUNC TEMPJAX_INIT(TEMPJAX_MODULE)(void) {
       AddTarget(targets, "tempjax_keep_f32", reinterpret_cast<void*>(&tempjax_keep_f32)) == 0 &&
       AddTarget(targets, "tempjax_segment_sizes",
                 reinterpret_cast<void*>(&tempjax_segment_sizes)) == 0 &&
-      AddTarget(targets, "tempjax_monte_carlo_keys",
-                reinterpret_cast<void*>(&tempjax_monte_carlo_keys)) == 0 &&
+      AddTarget(targets, "tempjax_monte_carlo_keep",
+                reinterpret_cast<void*>(&tempjax_monte_carlo_keep)) == 0 &&
       AddTarget(targets, "tempjax_persistence",
                 reinterpret_cast<void*>(&tempjax_persistence)) == 0 &&
       PyModule_AddObject(module, "targets", targets) == 0;
