@@ -22,7 +22,6 @@ import numpy as np
 
 from .. import fit
 from ..models import ModelState, registry
-from ..store.route import real_runs
 
 
 class Job(NamedTuple):
@@ -128,9 +127,8 @@ def units(route, first: int, stop: int, fit_features: int) -> list[Unit]:
     """The fit calls of blocks first .. stop - 1: all of them together where they hold at most
     `fit_features` features, else every block alone, cut between maps into pieces of at most
     `fit_features` features (a larger map is a piece of its own)."""
-    index = route.feature_index()
     blocks = [(route.block_slots(block), route.block_rows(block)) for block in range(first, stop)]
-    runs = [real_runs(index, slots) for slots, _ in blocks]
+    runs = [route.real_runs(slots) for slots, _ in blocks]
     features = sum(run.stop - run.start for block in runs for run in block)
     if features == 0:
         return []

@@ -27,7 +27,7 @@ class Layout(NamedTuple):
 
     def slots(self, block: int) -> slice:
         start = block * self.block_features
-        return slice(start, min(start + self.block_features, len(self.feature_index)))
+        return slice(start, min(start + self.block_features, self.feature_index.shape[0]))
 
 
 def pack_maps(feature_map: np.ndarray, num_maps: int, block_features: int) -> Layout:

@@ -43,6 +43,7 @@ class Route:
                              f"{attrs['format_version']})")
         self._attrs = attrs
         self._layout = None
+        self._blocks_layout = None
         self._slots = None
         self._arrays = {}
 
@@ -147,7 +148,7 @@ class Route:
     @property
     def num_blocks(self) -> int:
         """Chunks of the feature axis, each of whole maps (the unit of distributed work)."""
-        return self._packed().num_blocks
+        return self._blocks().num_blocks
 
     @property
     def block_features(self) -> int:
@@ -155,13 +156,17 @@ class Route:
 
     def block_rows(self, block: int) -> slice:
         """The maps (event layout: features) of block `block`."""
-        rows = self._packed().block_rows
+        rows = self._blocks().block_rows
         block = self._block_index(block)
         return slice(int(rows[block]), int(rows[block + 1]))
 
     def block_slots(self, block: int) -> slice:
         """The slots of block `block` (their features: `feature_index()[slots]`)."""
-        return self._packed().slots(self._block_index(block))
+        return self._blocks().slots(self._block_index(block))
+
+    def real_runs(self, slots: slice) -> list[slice]:
+        """The runs of consecutive real (not padding) slots within `slots`."""
+        return real_runs(self._blocks().feature_index, slots)
 
     def feature_index(self) -> np.ndarray:
         """[S] the route's feature in every slot, -1 for padding slots."""
@@ -209,10 +214,10 @@ class Route:
         stop = _checks.count("stop", stop)
         if not first < stop <= self.num_blocks:
             raise ValueError(f"stop = {stop} is outside ({first}, {self.num_blocks}]")
-        packed = self._packed()
+        packed = self._blocks()
         slots = slice(packed.slots(first).start, packed.slots(stop - 1).stop)
         rows = slice(int(packed.block_rows[first]), int(packed.block_rows[stop]))
-        return self.read_slots(real_runs(packed.feature_index, slots), rows, steps)
+        return self.read_slots(self.real_runs(slots), rows, steps)
 
     def read_slots(self, runs: list[slice], rows: slice, steps=None
                    ) -> tuple[History, np.ndarray]:
@@ -251,10 +256,10 @@ class Route:
                                        [np.zeros((0, len(KEYPOINT_FIELDS)))])
         if ids is not None:
             ids = np.array(sum((ids[run].tolist() for run in runs), []), dtype=str)
-        index = self.feature_index()
+        index = self._blocks().feature_index
         history = History._of_padded(Observations(states, offsets, mask, group), features,
                                      num_rows, num_steps, self.origin, keypoints, ids)
-        return history, np.concatenate([index[run] for run in runs] or [index[:0]])
+        return history, np.concatenate([index[run] for run in runs] or [np.zeros(0, np.int64)])
 
     def _read_into(self, reads) -> None:
         """Reads of (array key, selection of slices, numpy out) all at once: every chunk of
@@ -334,6 +339,16 @@ class Route:
             self._layout = _layout.Layout(self._array("feature_index")[:],
                                           self._array("block_rows")[:], self.block_features)
         return self._layout
+
+    def _blocks(self) -> _layout.Layout:
+        """The layout, its feature index left in the store (read slice by slice) until the whole
+        of it is needed: a worker holds only its blocks' part (1e7 slots: 80 MB)."""
+        if self._layout is not None:
+            return self._layout
+        if self._blocks_layout is None:
+            self._blocks_layout = _layout.Layout(self._array("feature_index"),
+                                                 self._array("block_rows")[:], self.block_features)
+        return self._blocks_layout
 
     def _slot_of_feature(self) -> np.ndarray:
         if self._slots is None:
