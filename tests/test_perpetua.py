@@ -359,6 +359,78 @@ def test_more_than_one_block_of_features_filters_each_feature_as_alone():
     assert np.isfinite(together).all()
 
 
+def replay_every_pair(stats, families, num_steps, detected, time, valid):
+    """One observation as the original folds it: every pair of every feature simulated, the
+    highest-weight one's beliefs replayed at every checkpoint."""
+    begin = valid & jnp.isnan(stats.latest)
+    stats = stats._replace(
+        persistence=stats.persistence._replace(
+            start=jnp.where(begin, time, stats.persistence.start),
+            latest=jnp.where(begin, time, stats.persistence.latest)),
+        latest=jnp.where(begin, time, stats.latest))
+    latest = jnp.where(valid, stats.latest, time)
+    checkpoints = perpetua_module.refine(jnp.stack([latest, time], axis=1), num_steps)
+    paths = perpetua_module.refine(jnp.stack([jnp.broadcast_to(latest[:, None], checkpoints.shape),
+                                              checkpoints], axis=-1), num_steps)
+    belief, _ = perpetua_module.simulate(stats, families, paths, record=False)
+    predictions = perpetua_module.best(belief, perpetua_module.pair_weights(stats))
+    persistence, emergence, mode, switches = (stats.persistence, stats.emergence, stats.mode,
+                                              stats.switches)
+    eps = stats.eps[:, None]
+    for at, prediction in zip(checkpoints.T, predictions.T):
+        vanished = valid & (mode == 1) & (prediction <= stats.delta_low)
+        pi = jnp.exp(mixture.log_weights(emergence)) * (1 - eps) + stats.emergence_pi * eps
+        emergence = perpetua_module._restart(emergence, at, pi, vanished)
+        mode = jnp.where(vanished, 0, mode)
+        appeared = valid & (mode == 0) & (prediction >= stats.delta_high)
+        pi = jnp.exp(mixture.log_weights(persistence)) * (1 - eps) + stats.persistence_pi * eps
+        persistence = perpetua_module._restart(persistence, at, pi, appeared)
+        mode = jnp.where(appeared, 1, mode)
+        switches = switches + appeared.astype(jnp.int32)
+    p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, False)
+    persistence = mixture.observe(persistence, stats.persistence_prior, families.persistence,
+                                  detected, time, p_miss, p_false, valid)
+    p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, True)
+    emergence = mixture.observe(emergence, stats.emergence_prior, families.emergence, detected,
+                                time, p_miss, p_false, valid)
+    return stats._replace(persistence=persistence, emergence=emergence, mode=mode,
+                          switches=switches, latest=jnp.where(valid, time, stats.latest))
+
+
+@pytest.mark.parametrize("persistence, emergence", [
+    (tj.models.exponential_prior([1 / 300, 1 / 3000], [0.7, 0.3]),
+     tj.models.exponential_prior([1 / 200, 1 / 2000], [0.4, 0.6])),
+    (tj.models.lognormal_prior([5.0, 7.0], [1.0, 0.5], [0.5, 0.5]),
+     tj.models.weibull_prior([0.8, 1.5], [300.0, 2000.0], [0.3, 0.7]))], ids=["exp", "mixed"])
+def test_update_replays_only_what_can_switch_and_equals_the_full_replay(persistence, emergence):
+    # Fast priors and close thresholds: many features switch at once (more than one chunk of
+    # replays per step), others stay clear; the update equals replaying every pair everywhere.
+    rng = np.random.default_rng(11)
+    features, steps = 64, 30
+    times = np.sort(rng.uniform(0, 20000, (features, steps)), axis=1).astype(np.float32)
+    detected = rng.random((features, steps)) < 0.5
+    valid = rng.random((features, steps)) < 0.9
+    model = tj.models.perpetua(persistence, emergence, delta_low=0.3, delta_high=0.7, num_steps=3)
+    families = perpetua_module.Families(persistence.family, emergence.family)
+    stats = model.init(features).stats
+
+    def run(observe):
+        @jax.jit
+        def scan(stats):
+            def step(stats, row):
+                return observe(stats, families, 3, *row), stats.switches
+            return jax.lax.scan(step, stats, (jnp.asarray(detected.T), jnp.asarray(times.T),
+                                              jnp.asarray(valid.T)))
+        return jax.tree_util.tree_map(np.asarray, scan(stats))
+
+    (fast, fast_switches), (full, full_switches) = run(perpetua_module.observe), \
+        run(replay_every_pair)
+    assert full.switches.sum() > 100 and np.diff(full_switches, axis=0).sum(axis=1).max() > 8
+    for got, expected in zip(jax.tree_util.tree_leaves(fast), jax.tree_util.tree_leaves(full)):
+        np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(fast_switches, full_switches)
+
+
 # -- learned priors ------------------------------------------------------------------------------
 
 

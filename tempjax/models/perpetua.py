@@ -14,6 +14,11 @@ re-initialises the mixture it enters at that time with weights (1 - eps) tau + e
 prior's weights). Then both mixtures take the observation (the emergence mixture once started).
 The arithmetic is the original's, in float32 (see `_mixture_filter`).
 
+Only the highest-weight pair's belief is a prediction, so update and predict simulate that pair
+alone. Until its first switch a pair follows its data filters, whose beliefs are monotone in time:
+where the belief at the observation is clear of the threshold, no sub-step before it switches and
+the replay is skipped; the replays of the others run on them gathered in chunks.
+
 predict simulates each query time on its own path from L (a function of the state and that
 time); `chained=True` simulates the query times as one path in the order given, as the original
 does, so that a prediction then depends on the earlier query times of the same call.
@@ -32,7 +37,8 @@ from ..history import History
 from . import _mixture_filter as mixture
 from ._mixture_filter import FilterState, Prior
 from ._prior_fit import fit_priors, phase_durations
-from ._survival import SurvivalPrior, as_prior, check_family, exponential_prior
+from ._survival import (P_HIGH, P_LOW, SurvivalPrior, as_prior, check_family, exponential_prior,
+                        log_survival)
 from .base import Kernel, ModelState, TemporalModel, make_model
 from .persistence import _check_time_order, _parameter, _probability
 from .registry import ModelSpec, Option, flag, integer, number, number_or_numbers, register
@@ -89,49 +95,94 @@ def pair_weights(stats: PerpetuaStats):
     return weights / weights.sum(axis=1, keepdims=True)
 
 
-def simulate(stats: PerpetuaStats, families: Families, times, record: bool = True,
-             unroll: int | bool = 1):
-    """Switching of every pair along times [F, B, S] (B paths of S sub-steps from each feature's
-    latest observation): (belief, mode) [S, F, B, P] of each pair at each sub-step, or only at the
-    last ([F, B, P]) where not `record`. `unroll`: sub-steps per iteration of the loop."""
+def _pair_parts(stats: PerpetuaStats, pairs):
+    """The emergence and persistence filters and priors of pairs c = i K_p + j, their component
+    axis indexed by pair: pairs [P'] (static, every feature) or [F, P'] (per feature)."""
     num_persistence = stats.persistence_pi.shape[1]
-    pairs = stats.persistence_pi.shape[1] * stats.emergence_pi.shape[1]
-    emergence_of = np.arange(pairs) // num_persistence
-    persistence_of = np.arange(pairs) % num_persistence
-    e_first = stats.emergence_prior.first[:, None, emergence_of]     # [F, 1, P]
-    e_second = stats.emergence_prior.second[:, None, emergence_of]
-    p_first = stats.persistence_prior.first[:, None, persistence_of]
-    p_second = stats.persistence_prior.second[:, None, persistence_of]
+    if isinstance(pairs, np.ndarray):
+        def take(values, components):
+            return values[:, components]
+    else:
+        def take(values, components):
+            # A select per component: XLA's gather on a CPU costs far more for so few columns.
+            taken = jnp.broadcast_to(values[:, :1], components.shape)
+            for component in range(1, values.shape[1]):
+                taken = jnp.where(components == component, values[:, component:component + 1],
+                                  taken)
+            return taken
+    parts = []
+    for state, prior, components in ((stats.emergence, stats.emergence_prior,
+                                      pairs // num_persistence),
+                                     (stats.persistence, stats.persistence_prior,
+                                      pairs % num_persistence)):
+        parts.append((state._replace(evidence=take(state.evidence, components)),
+                      Prior(take(prior.first, components), take(prior.second, components))))
+    return parts
+
+
+def simulate(stats: PerpetuaStats, families: Families, times, pairs=None, record: bool = True,
+             unroll: int | bool = 1):
+    """Switching of pairs along times [F, B, S] (B paths of S sub-steps from each feature's
+    latest observation): (belief, mode) [S, F, B, P'] of each pair at each sub-step, or only at
+    the last ([F, B, P']) where not `record`. pairs: the pairs simulated, [F, P'] int32 (None:
+    all P, in order); each pair's switching is independent of the others'. `unroll`: sub-steps
+    per iteration of the loop.
+
+    A sub-step evaluates one filter per pair, the one its mode follows: the data filter until
+    the pair's first switch into that mode, then one started at the switch (no observation).
+    """
+    if pairs is None:
+        pairs = np.arange(stats.persistence_pi.shape[1] * stats.emergence_pi.shape[1])
+    (emergence, e_prior), (persistence, p_prior) = _pair_parts(stats, pairs)
+
+    def per_pair(values):   # [F, P'] -> [F, 1, P']
+        return values[:, None]
+
+    def per_feature(values):   # [F] -> [F, 1, 1]
+        return values[:, None, None]
+
+    e_first, e_second = per_pair(e_prior.first), per_pair(e_prior.second)
+    p_first, p_second = per_pair(p_prior.first), per_pair(p_prior.second)
     e_started = mixture.fresh_belief(families.emergence, 0.0, e_first, e_second, True)
     p_started = mixture.fresh_belief(families.persistence, 0.0, p_first, p_second, False)
-    low, high = stats.delta_low[:, None, None], stats.delta_high[:, None, None]
+    # ln p(Y | unchanged) - ln p(Y | component), as mixture.component_beliefs adds it to ln S.
+    e_offset = per_pair(emergence.log_likelihood[:, None] - emergence.evidence)
+    p_offset = per_pair(persistence.log_likelihood[:, None] - persistence.evidence)
+    e_start, p_start = per_feature(emergence.start), per_feature(persistence.start)
+    inactive = per_feature(jnp.isinf(emergence.latest))
+    low, high = per_feature(stats.delta_low), per_feature(stats.delta_high)
 
     def step(carry, now):
         mode, e_since, p_since, _ = carry  # e_since, p_since: NaN while the data filter holds
-        e_data = mixture.component_beliefs(stats.emergence, stats.emergence_prior,
-                                           families.emergence, now, True)
-        p_data = mixture.component_beliefs(stats.persistence, stats.persistence_prior,
-                                           families.persistence, now, False)
-        e_data = jnp.moveaxis(e_data[:, emergence_of], 1, -1)           # [F, B, P]
-        p_data = jnp.moveaxis(p_data[:, persistence_of], 1, -1)
-        e_fresh = mixture.fresh_belief(families.emergence, now[..., None] - e_since, e_first,
-                                       e_second, True)
-        p_fresh = mixture.fresh_belief(families.persistence, now[..., None] - p_since, p_first,
-                                       p_second, False)
-        e_belief = jnp.where(jnp.isnan(e_since), e_data, e_fresh)
-        p_belief = jnp.where(jnp.isnan(p_since), p_data, p_fresh)
-        vanished = (mode == 1) & (p_belief <= low)
-        e_belief = jnp.where(vanished, e_started, e_belief)
-        e_since = jnp.where(vanished, now[..., None], e_since)
+        now = now[..., None]
+        persistent = mode == 1
+        since = jnp.where(persistent, p_since, e_since)
+        data = jnp.isnan(since)
+        origin = jnp.where(data, jnp.where(persistent, p_start, e_start), since)
+        # A started filter has no observation: its belief is the prior's, ln S plus 0.
+        offset = jnp.where(data, jnp.where(persistent, p_offset, e_offset), 0.0)
+        if families.persistence == families.emergence:
+            log_s = log_survival(families.persistence, now - origin,
+                                 jnp.where(persistent, p_first, e_first),
+                                 jnp.where(persistent, p_second, e_second))
+        else:
+            log_s = jnp.where(persistent,
+                              log_survival(families.persistence, now - origin, p_first, p_second),
+                              log_survival(families.emergence, now - origin, e_first, e_second))
+        survival = jnp.clip(jnp.exp(offset + log_s), P_LOW, P_HIGH)   # persistence's belief
+        emerged = jnp.nan_to_num(1 - survival, nan=P_LOW, neginf=P_LOW, posinf=P_HIGH)
+        emerged = jnp.where(data & inactive, 0.0, emerged)              # emergence's belief
+        vanished = persistent & (survival <= low)
+        e_belief = jnp.where(vanished, e_started, emerged)
+        e_since = jnp.where(vanished, now, e_since)
         mode = jnp.where(vanished, 0, mode)
         appeared = (mode == 0) & (e_belief >= high)
-        p_belief = jnp.where(appeared, p_started, p_belief)
-        p_since = jnp.where(appeared, now[..., None], p_since)
+        p_since = jnp.where(appeared, now, p_since)
+        belief = jnp.where(appeared, p_started, jnp.where(mode == 1, survival, e_belief))
         mode = jnp.where(appeared, 1, mode)
-        belief = jnp.where(mode == 1, p_belief, e_belief)
         return (mode, e_since, p_since, belief), (belief, mode) if record else None
 
-    shape = times.shape[:2] + (pairs,)
+    shape = times.shape[:2] + (pairs.shape[-1],)
     never = jnp.full(shape, jnp.nan, jnp.float32)
     initial = (jnp.broadcast_to(stats.mode[:, None, None], shape), never, never, never)
     (mode, _, _, belief), recorded = jax.lax.scan(step, initial, jnp.moveaxis(times, -1, 0),
@@ -157,15 +208,26 @@ def query_paths(latest, offsets, num_steps: int, chained: bool):
 
 
 def predict_pairs(stats: PerpetuaStats, families: Families, offsets, num_steps: int,
-                  chained: bool):
-    """(belief, mode) [F, Q, P] of every pair at offsets [F, Q], and the pair weights [F, P]."""
+                  chained: bool, pairs=None):
+    """(belief, mode) [F, Q, P'] of the pairs `pairs` ([F, P'] int32; None: all P) at offsets
+    [F, Q], and the pair weights [F, P]."""
     paths, at = query_paths(stats.latest, offsets, num_steps, chained)
     if not chained:
-        belief, mode = simulate(stats, families, paths, record=False)   # [F, Q, P]
+        belief, mode = simulate(stats, families, paths, pairs, record=False)   # [F, Q, P']
         return belief, mode, pair_weights(stats)
-    belief, mode = simulate(stats, families, paths)
-    belief, mode = belief[at, :, 0], mode[at, :, 0]                     # [Q, F, P]
+    belief, mode = simulate(stats, families, paths, pairs)
+    belief, mode = belief[at, :, 0], mode[at, :, 0]                           # [Q, F, P']
     return jnp.moveaxis(belief, 0, 1), jnp.moveaxis(mode, 0, 1), pair_weights(stats)
+
+
+def best_pair(weights):
+    """[F, 1] int32: the highest-weight pair of weights [F, P] (first on ties, the first NaN
+    where there is one), as jnp.argmax picks it; from two plain reductions, since XLA's
+    arg-max reduction on a CPU costs about as much as the rest of an observation's update."""
+    top = weights.max(axis=1, keepdims=True)
+    highest = (weights == top) | jnp.isnan(weights)
+    pairs = jnp.arange(weights.shape[1], dtype=jnp.int32)
+    return jnp.where(highest, pairs, weights.shape[1]).min(axis=1, keepdims=True)
 
 
 def best(belief, weights):
@@ -178,6 +240,56 @@ def _restart(state: FilterState, at, pi, where) -> FilterState:
     return jax.tree_util.tree_map(
         lambda a, b: jnp.where(where.reshape(where.shape + (1,) * (a.ndim - 1)), a, b),
         restarted, state)
+
+
+# How close to a threshold (as a share of its distance from 0, for delta_low, or from 1, for
+# delta_high) a belief at an observation may be for the replay to be skipped: the beliefs are
+# monotone in time, float32 rounding (a few ulp of exp, log and the normal's log tail) aside.
+_MARGIN = np.float32(1e-3)
+# The switching replays of an update run on at most this share of a block's features at once.
+_REPLAY_SHARE = 8
+
+
+def _may_switch(stats: PerpetuaStats, families: Families, pair, until):
+    """[F] bool: the pair `pair` [F, 1] may switch at a sub-step up to `until` [F]. Until its
+    first switch a pair follows its data filter, whose belief only falls (persistence) or rises
+    (emergence) with time: a belief at `until` clear of the threshold holds at every sub-step."""
+    (emergence, e_prior), (persistence, p_prior) = _pair_parts(stats, pair)
+    now = until[:, None]
+    e_belief = mixture.component_beliefs(emergence, e_prior, families.emergence, now,
+                                         True)[:, 0, 0]
+    p_belief = mixture.component_beliefs(persistence, p_prior, families.persistence, now,
+                                         False)[:, 0, 0]
+    low, high = stats.delta_low, stats.delta_high
+    clear = jnp.where(stats.mode == 1, p_belief > low * (1 + _MARGIN),
+                      e_belief < high - (1 - high) * _MARGIN - np.float32(1e-6))
+    return ~clear   # NaN beliefs are replayed
+
+
+def _replay(stats: PerpetuaStats, families: Families, pair, checkpoints, paths):
+    """(persistence, emergence, mode, switches) after the switches at checkpoints [F, n + 1]
+    predicted along paths [F, n + 1, n + 1] by the pair `pair` [F, 1]."""
+    belief, _ = simulate(stats, families, paths, pair, record=False)
+    predictions = belief[..., 0]                                             # [F, n + 1]
+    eps = stats.eps
+
+    def switch(carry, checkpoint):
+        persistence, emergence, mode, switches = carry
+        at, prediction = checkpoint
+        vanished = (mode == 1) & (prediction <= stats.delta_low)
+        pi = (jnp.exp(mixture.log_weights(emergence)) * (1 - eps)[:, None]
+              + stats.emergence_pi * eps[:, None])
+        emergence = _restart(emergence, at, pi, vanished)
+        mode = jnp.where(vanished, 0, mode)
+        appeared = (mode == 0) & (prediction >= stats.delta_high)
+        pi = (jnp.exp(mixture.log_weights(persistence)) * (1 - eps)[:, None]
+              + stats.persistence_pi * eps[:, None])
+        persistence = _restart(persistence, at, pi, appeared)
+        return (persistence, emergence, jnp.where(appeared, 1, mode),
+                switches + appeared.astype(jnp.int32)), None
+
+    return jax.lax.scan(switch, (stats.persistence, stats.emergence, stats.mode,
+                                 stats.switches), (checkpoints.T, predictions.T))[0]
 
 
 def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, time,
@@ -193,31 +305,30 @@ def observe(stats: PerpetuaStats, families: Families, num_steps: int, detected, 
     checkpoints = refine(jnp.stack([latest, time], axis=1), num_steps)       # [F, n + 1]
     paths = refine(jnp.stack([jnp.broadcast_to(latest[:, None], checkpoints.shape), checkpoints],
                              axis=-1), num_steps)                            # [F, n + 1, n + 1]
-    # The sub-steps and checkpoints of one observation are few (num_steps + 1): unrolled, XLA fuses
-    # them into a few loops over the features instead of one small loop body per sub-step.
-    belief, _ = simulate(stats, families, paths, record=False, unroll=True)
-    weights = pair_weights(stats)
-    predictions = best(belief, weights)                                      # [F, n + 1]
-    eps = stats.eps
+    # Only the highest-weight pair's belief is a prediction; a feature whose pair cannot switch
+    # keeps its state through the replay, which then runs only on the others, gathered in
+    # chunks (most features switch at few observations).
+    pair = best_pair(pair_weights(stats))
+    replayed = valid & _may_switch(stats, families, pair, paths.max(axis=(1, 2)))
+    features = len(replayed)
+    chunk = max(features // _REPLAY_SHARE, 1)
+    rank = jnp.cumsum(replayed.astype(jnp.int32)) - 1
+    rows_of = jnp.arange(features, dtype=jnp.int32)
 
-    def switch(carry, checkpoint):
-        persistence, emergence, mode, switches = carry
-        at, prediction = checkpoint
-        vanished = valid & (mode == 1) & (prediction <= stats.delta_low)
-        pi = (jnp.exp(mixture.log_weights(emergence)) * (1 - eps)[:, None]
-              + stats.emergence_pi * eps[:, None])
-        emergence = _restart(emergence, at, pi, vanished)
-        mode = jnp.where(vanished, 0, mode)
-        appeared = valid & (mode == 0) & (prediction >= stats.delta_high)
-        pi = (jnp.exp(mixture.log_weights(persistence)) * (1 - eps)[:, None]
-              + stats.persistence_pi * eps[:, None])
-        persistence = _restart(persistence, at, pi, appeared)
-        return (persistence, emergence, jnp.where(appeared, 1, mode),
-                switches + appeared.astype(jnp.int32)), None
+    def replay_chunk(carry):
+        first, switched = carry
+        slot = jnp.where(replayed & (rank >= first), rank - first, chunk)
+        rows = jnp.full(chunk, features, jnp.int32).at[slot].set(rows_of, mode="drop")
+        taken = jax.tree_util.tree_map(lambda a: a[jnp.minimum(rows, features - 1)],
+                                       (stats, pair, checkpoints, paths))
+        new = _replay(*taken[:1], families, *taken[1:])
+        switched = jax.tree_util.tree_map(lambda a, b: a.at[rows].set(b, mode="drop"),
+                                          switched, new)
+        return first + chunk, switched
 
-    (persistence, emergence, mode, switches), _ = jax.lax.scan(
-        switch, (stats.persistence, stats.emergence, stats.mode, stats.switches),
-        (checkpoints.T, predictions.T), unroll=True)
+    _, (persistence, emergence, mode, switches) = jax.lax.while_loop(
+        lambda carry: carry[0] <= rank[-1], replay_chunk,
+        (jnp.int32(0), (stats.persistence, stats.emergence, stats.mode, stats.switches)))
     p_miss, p_false = mixture.detector(stats.p_miss, stats.p_false, False)
     persistence = mixture.observe(persistence, stats.persistence_prior, families.persistence,
                                   detected, time, p_miss, p_false, valid)
@@ -288,8 +399,9 @@ def _kernel(families: Families, num_steps: int, chained: bool) -> Kernel:
                 start=jnp.where(started, stats.persistence.start, queries[:, 0]),
                 latest=jnp.where(started, stats.persistence.latest, queries[:, 0])))
         queries = jnp.where(started[:, None], queries, queries[:, :1])
-        belief, _, weights = predict_pairs(stats, families, queries, num_steps, chained)
-        return best(belief, weights)
+        # Only the highest-weight pair's belief is the prediction: only that pair is simulated.
+        pair = best_pair(pair_weights(stats))
+        return predict_pairs(stats, families, queries, num_steps, chained, pair)[0][..., 0]
 
     return Kernel(_init, _updater(families, num_steps), predict)
 
