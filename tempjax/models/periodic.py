@@ -46,7 +46,8 @@ from .. import _checks
 from .._phase import PeriodTable, period_table, reduced_angle, unit_phasor
 from .._time import bucket
 from ..history import History, Observations
-from .base import Kernel, ModelState, TemporalModel, make_model
+from .base import (Clock, Kernel, ModelState, TemporalModel, _check_history,
+                   device_observations, make_model)
 from .fremen import default_periods, fremen
 from .registry import ModelSpec, Option, flag, integer, number, register
 
@@ -129,8 +130,19 @@ def periodic(order: int = 4, shared: bool = False, l2: float = 0.5, steps: int =
     def grow_and_update(state: ModelState, history: History) -> ModelState:
         return model.update(_with_capacity(state, history), history)
 
-    # Fitting grows the initial buffer too: update(init(F), history), with no fused fit.
-    return model._replace(update=grow_and_update, fit=None)
+    compiled_fit = _compiled_fit(settings)
+
+    def fit(history: History) -> ModelState:
+        # update(init(F), history) as one program whose empty buffer, as wide as the history
+        # needs (the width grow_and_update gives it), is a constant: no init or slicing programs.
+        _check_history(history)
+        clock = Clock.of(history.origin)  # an unrepresentable clock is refused before device work
+        capacity = bucket(int(history.mask.sum(axis=1).max(initial=0)))
+        padded = bucket(history.num_features)
+        obs = device_observations(history, padded, history.origin)
+        return ModelState(compiled_fit(padded, capacity, obs), clock, history.num_features)
+
+    return model._replace(update=grow_and_update, fit=fit)
 
 
 class _Settings(NamedTuple):
@@ -149,17 +161,30 @@ class _Settings(NamedTuple):
 def _kernel(settings: _Settings) -> Kernel:
     """The kernel of one configuration: models built alike share their compiled functions."""
     def init(num_features: int) -> PeriodicStats:
-        zeros = jnp.zeros(num_features, jnp.float32)
-        return PeriodicStats(
-            jnp.zeros((num_features, INITIAL_CAPACITY), jnp.float32),
-            jnp.zeros((num_features, INITIAL_CAPACITY), bool), jnp.zeros(num_features, jnp.int32),
-            zeros, zeros, jnp.zeros((num_features, 2, settings.order), jnp.float32),
-            jnp.zeros((num_features, settings.order), jnp.float32))
+        return _empty(num_features, INITIAL_CAPACITY, settings.order)
 
     def update(stats: PeriodicStats, obs: Observations) -> PeriodicStats:
         return _fit(*_merge(stats, obs), settings)
 
     return Kernel(init, update, _predict)
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_fit(settings: _Settings):
+    """update(empty buffer of static width, observations), compiled, of one configuration."""
+    update = _kernel(settings).update
+    return jax.jit(lambda num_features, capacity, obs: update(
+        _empty(num_features, capacity, settings.order), obs), static_argnums=(0, 1))
+
+
+def _empty(num_features: int, capacity: int, order: int) -> PeriodicStats:
+    """The statistics of features with no observation, a buffer of `capacity` slots."""
+    zeros = jnp.zeros(num_features, jnp.float32)
+    return PeriodicStats(
+        jnp.zeros((num_features, capacity), jnp.float32), jnp.zeros((num_features, capacity), bool),
+        jnp.zeros(num_features, jnp.int32), zeros, zeros,
+        jnp.zeros((num_features, 2, order), jnp.float32), jnp.zeros((num_features, order),
+                                                                   jnp.float32))
 
 
 def _predict(stats: PeriodicStats, offsets: jax.Array) -> jax.Array:
