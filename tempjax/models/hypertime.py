@@ -104,9 +104,9 @@ class _Settings(NamedTuple):
 
 
 # Components per class: each one is a [F, S, N, D] slice of the EM's and predict's temporaries,
-# so their memory grows with them; EM steps: an int32 loop.
+# so their memory grows with them; EM steps: an int32 loop of iterations + 1 steps.
 MAX_COMPONENTS = 64
-_MAX_ITERATIONS = 2**31 - 1
+_MAX_ITERATIONS = 2**31 - 2
 
 
 def hypertime(periods=2, components: int = 2, iterations: int = 30, shared: bool = False,
@@ -305,7 +305,9 @@ def _start(membership, angle, components: int):
 
 
 def _em(points, membership, start, iterations: int, regularization: float):
-    """fit_mixtures from the start's observations `start` [F, S, C]."""
+    """fit_mixtures from the start's observations `start` [F, S, C]. A loop step factorises the
+    covariances and then, in all but the last of iterations + 1 steps, improves them: one copy of
+    the factorisation in the program."""
     dimensions = points.shape[-1]
     counts = jnp.sum(membership, axis=2)                                    # [F, S]
     means = points[jnp.arange(points.shape[0])[:, None, None], start]       # [F, S, C, D]
@@ -315,10 +317,8 @@ def _em(points, membership, start, iterations: int, regularization: float):
     covariance = jnp.einsum("fsn,fsnd,fsne->fsde", weight, spread, spread, precision=_EXACT)
     covariance = jnp.broadcast_to(covariance[:, :, None], means.shape + (dimensions,))
     log_weights = jnp.full(means.shape[:-1], -math.log(start.shape[2]), jnp.float32)
-    parameters = (log_weights,) + _factors(covariance, regularization) + (means,)
 
-    def step(_, parameters):
-        log_weights, whitening, log_scale, means = parameters
+    def improve(log_weights, means, whitening, log_scale):
         joint = _log_joint(points, log_weights, means, whitening, log_scale)    # [F, S, C, N]
         responsibility = jax.nn.softmax(joint, axis=2) * membership[:, :, None]
         mass = jnp.sum(responsibility, axis=3)                                   # [F, S, C]
@@ -328,9 +328,20 @@ def _em(points, membership, start, iterations: int, regularization: float):
         covariance = jnp.einsum("fscn,fscnd,fscne->fscde", share, spread, spread,
                                 precision=_EXACT)
         log_weights = jnp.log(jnp.maximum(mass / jnp.maximum(counts, _TINY)[..., None], _TINY))
-        return (log_weights,) + _factors(covariance, regularization) + (means,)
+        return log_weights, means, covariance
 
-    log_weights, whitening, log_scale, means = jax.lax.fori_loop(0, iterations, step, parameters)
+    def step(i, parameters):
+        log_weights, means, covariance = parameters[:3]
+        whitening, log_scale = _factors(covariance, regularization)
+        improved = jax.lax.cond(i < iterations, improve, lambda w, m, *_: (w, m, covariance),
+                                log_weights, means, whitening, log_scale)
+        return improved + (whitening, log_scale)
+
+    shape = means.shape[:-1]
+    factors = (jnp.zeros(shape + (dimensions, dimensions), jnp.float32),
+               jnp.zeros(shape, jnp.float32))
+    log_weights, means, _, whitening, log_scale = jax.lax.fori_loop(
+        0, iterations + 1, step, (log_weights, means, covariance) + factors)
     return counts, log_weights, means, whitening, log_scale
 
 
