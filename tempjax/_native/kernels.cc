@@ -594,6 +594,25 @@ std::unique_ptr<int64_t[]> SegmentStarts(const int32_t* sizes, int64_t segments,
   return starts;
 }
 
+// A stable counting sort of the features by segment: order [count], the features of segment s at
+// starts[s] .. starts[s + 1] in their order; put(at, i) stores feature i's value at place `at`.
+// Features whose id is outside [0, S), or beyond their segment's size, are left out.
+template <typename Put>
+std::unique_ptr<int64_t[]> SortBySegment(const int32_t* id, int64_t count, int64_t segments,
+                                         const int64_t* starts, const Put& put) {
+  std::unique_ptr<int64_t[]> order(new int64_t[count]);
+  std::unique_ptr<int64_t[]> next(new int64_t[segments]);
+  std::copy(starts, starts + segments, next.get());
+  for (int64_t i = 0; i < count; ++i) {
+    const int32_t s = id[i];
+    if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
+    const int64_t at = next[s]++;
+    order[at] = i;
+    put(at, i);
+  }
+  return order;
+}
+
 // The order-preserving unsigned key of tempjax.strategies._keys: a float32 value's key (NaN
 // lowest, -0.0 and subnormals equal to 0, which XLA flushes on the CPU), or a uint32 key as is.
 inline uint32_t KeyOf(uint32_t key) { return key; }
@@ -631,17 +650,10 @@ ffi::Error Keep(ffi::ThreadPool pool, ffi::Buffer<Type> keys, ffi::Buffer<ffi::S
   if (!starts)
     return ffi::Error::InvalidArgument("keep: the segment sizes add up to more than the keys");
   if (!in_place) {
-    std::unique_ptr<int64_t[]> order(new int64_t[count]);
     std::unique_ptr<uint32_t[]> sorted_keys(new uint32_t[count]);
-    std::unique_ptr<int64_t[]> next(new int64_t[segments]);
-    std::copy(starts.get(), starts.get() + segments, next.get());
-    for (int64_t i = 0; i < count; ++i) {
-      const int32_t s = id[i];
-      if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
-      const int64_t at = next[s]++;
-      order[at] = i;
+    const auto order = SortBySegment(id, count, segments, starts.get(), [&](int64_t at, int64_t i) {
       sorted_keys[at] = KeyOf(key[i]);
-    }
+    });
     ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
       for (int64_t s = begin; s < end; ++s) {
         const int64_t first = starts[s], size = starts[s + 1] - first;
@@ -914,17 +926,10 @@ ffi::Error MonteCarloKeep(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> values,
     return ffi::Error::Success();
   }
   // Segments in no order: gathered first by a stable counting sort (as Keep does).
-  std::unique_ptr<int64_t[]> order(new int64_t[count]);
   std::unique_ptr<float[]> sorted_values(new float[count]);
-  std::unique_ptr<int64_t[]> next(new int64_t[segments]);
-  std::copy(starts.get(), starts.get() + segments, next.get());
-  for (int64_t i = 0; i < count; ++i) {
-    const int32_t s = id[i];
-    if (s < 0 || s >= segments || next[s] >= starts[s + 1]) continue;
-    const int64_t at = next[s]++;
-    order[at] = i;
+  const auto order = SortBySegment(id, count, segments, starts.get(), [&](int64_t at, int64_t i) {
     sorted_values[at] = value[i];
-  }
+  });
   ParallelFor(pool, segments, 64, [&](int64_t begin, int64_t end) {
     std::vector<float> uniforms;
     std::vector<uint32_t> keys;
