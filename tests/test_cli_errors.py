@@ -174,11 +174,17 @@ def test_reading_a_folder_as_a_history_is_one_line(tmp_path, capsys):
 
 
 def test_an_interrupted_process_prints_no_traceback(tmp_path):
-    # A real SIGINT, in a process of its own, while the command works.
-    code = ("import signal, threading, os, tempjax.datasets.simulate as s\n"
+    # A real SIGINT, in a process of its own, while the command works. Its Ctrl-C is a
+    # terminal's (a process started in the background inherits SIGINT ignored), and it waits in
+    # short sleeps: the signal may reach one of JAX's threads, and the main thread raises
+    # KeyboardInterrupt only when it next runs Python code.
+    code = ("import signal, time, os\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            "import tempjax.datasets.simulate as s\n"
             "def slow(**kwargs):\n"
             "    os.kill(os.getpid(), signal.SIGINT)\n"
-            "    threading.Event().wait(30)\n"
+            "    for _ in range(300):\n"
+            "        time.sleep(0.1)\n"
             "s.simulate_route = slow\n"
             "from tempjax.cli import main\n"
             f"raise SystemExit(main(['simulate', '--out', {str(tmp_path / 'r.npz')!r}]))\n")
