@@ -116,9 +116,9 @@ def run_task(job: Job, first: int, stop: int) -> int:
             selected[where] = np.asarray(job.strategy.select(unit_scores.T, groups, num_rows,
                                                              key)).T
         scored += state.num_features
-    writes = [(outputs["scores"], scores)] + (
-        [] if selected is None else [(outputs["selected"], selected)])
-    _write(writes, slots)
+    outputs["scores"][slots] = scores
+    if selected is not None:
+        outputs["selected"][slots] = selected
     outputs["done"][first:stop] = True  # after the scores: a task killed before is re-run
     return scored
 
@@ -165,19 +165,6 @@ def _pieces(route, runs: list, fit_features: int) -> list[Unit]:
         last_row = int(feature_map[end - 1]) if route.layout == "maps" else int(chosen[-1])
         result.append(Unit(piece_runs, slice(first_row, last_row + 1)))
     return result
-
-
-def _write(writes: list, slots: slice) -> None:
-    """Rows `slots` of every (zarr array, values) of `writes`, all chunks in flight at once."""
-    import asyncio
-
-    from zarr.core.sync import sync
-
-    async def everything():
-        await asyncio.gather(*(array.async_array.setitem(slots, values)
-                               for array, values in writes))
-
-    sync(everything())
 
 
 def _fitted_state(job: Job, route, model, unit: Unit):

@@ -267,8 +267,8 @@ class Route:
         thread hand-offs wait for the one before)."""
         import asyncio
 
-        from zarr.core.buffer import default_buffer_prototype
-        from zarr.core.sync import sync
+        from zarr.buffer import default_buffer_prototype
+        from zarr.core.sync import sync  # no public call runs several reads at once
 
         wrap = default_buffer_prototype().nd_buffer.from_numpy_array
         arrays = [self._array(key).async_array for key, _, _ in reads]  # opened outside the loop
